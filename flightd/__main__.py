@@ -1,0 +1,3 @@
+from flightd.cli import main
+
+raise SystemExit(main())

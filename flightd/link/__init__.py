@@ -1,0 +1,1 @@
+"""MAVLink link: transports, codec, signing, autopilot flavours and the connection manager."""

@@ -1,0 +1,164 @@
+"""MAVLink 2 codec around pymavlink's generated parser, made safe for untrusted input.
+
+`decode()` never raises: malformed frames (bad prefix, truncated, bad CRC, wrong signature, bad
+lengths, unknown message ids) are counted by kind and dropped. Sequence gaps are counted per
+sender. Datagram transports reset the parser at every datagram boundary, since MAVLink frames never
+span UDP datagrams and a truncated one must not swallow the next good frame.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402  (MAVLINK20 first)
+
+from flightd.link.signing import (  # noqa: E402
+    MSG_ID_RADIO_STATUS,
+    SigningConfig,
+    UnsignedPolicy,
+    signing_timestamp_now,
+)
+
+MAVLinkMessage = mavlink.MAVLink_message
+
+
+@dataclass(slots=True)
+class CodecStats:
+    rx_bytes: int = 0
+    rx_messages: int = 0
+    rx_bad_prefix: int = 0
+    rx_bad_crc: int = 0
+    rx_bad_signature: int = 0
+    rx_bad_length: int = 0
+    rx_unknown_id: int = 0
+    rx_truncated: int = 0
+    rx_other_errors: int = 0
+    rx_seq_lost: int = 0
+    tx_messages: int = 0
+    tx_bytes: int = 0
+
+    @property
+    def rx_errors(self) -> int:
+        return (
+            self.rx_bad_prefix
+            + self.rx_bad_crc
+            + self.rx_bad_signature
+            + self.rx_bad_length
+            + self.rx_unknown_id
+            + self.rx_truncated
+            + self.rx_other_errors
+        )
+
+    def as_dict(self) -> dict[str, int]:
+        d = asdict(self)
+        d["rx_errors"] = self.rx_errors
+        return d
+
+
+class MavCodec:
+    def __init__(self, system_id: int, component_id: int, signing: SigningConfig | None = None) -> None:
+        self.signing = signing
+        self.stats = CodecStats()
+        self._last_seq: dict[tuple[int, int], int] = {}
+        self.mav = self._new_mavlink(system_id, component_id)
+        # One parser per byte stream (tcpin clients interleave chunks); the encoder is self.mav.
+        self._parsers: dict[Any, Any] = {None: self.mav}
+
+    def _new_mavlink(self, system_id: int, component_id: int) -> Any:
+        mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        mav.robust_parsing = True
+        if self.signing is not None:
+            mav.signing.secret_key = self.signing.key
+            mav.signing.link_id = self.signing.link_id
+            mav.signing.sign_outgoing = self.signing.sign_outgoing
+            mav.signing.timestamp = signing_timestamp_now()
+            mav.signing.allow_unsigned_callback = self._allow_unsigned
+        return mav
+
+    @property
+    def system_id(self) -> int:
+        return int(self.mav.srcSystem)
+
+    @property
+    def component_id(self) -> int:
+        return int(self.mav.srcComponent)
+
+    def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
+        assert self.signing is not None
+        return self.signing.unsigned is UnsignedPolicy.ACCEPT or msg_id == MSG_ID_RADIO_STATUS
+
+    # --- encoding -------------------------------------------------------------------------------
+
+    def encode(self, msg: MAVLinkMessage) -> bytes:
+        if self.signing is not None and self.signing.sign_outgoing:
+            # pymavlink bumps the timestamp per frame; keep it near wall time after long idle.
+            self.mav.signing.timestamp = max(self.mav.signing.timestamp, signing_timestamp_now())
+        buf = bytes(msg.pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.stats.tx_messages += 1
+        self.stats.tx_bytes += len(buf)
+        return buf
+
+    # --- decoding -------------------------------------------------------------------------------
+
+    def decode(self, data: bytes, *, datagram: bool = False, stream: Any = None) -> list[MAVLinkMessage]:
+        """Frames in `data`; `stream` keys the parser state of one byte stream (None: the default)."""
+        self.stats.rx_bytes += len(data)
+        parser = self._parsers.get(stream)
+        if parser is None:
+            parser = self._parsers[stream] = self._new_mavlink(self.system_id, self.component_id)
+        out: list[MAVLinkMessage] = []
+        try:
+            msgs = parser.parse_buffer(data) or []
+            for m in msgs:
+                self._classify(m, out)
+        except Exception:  # pymavlink can raise beyond MAVError on hostile input; never let it escape
+            self.stats.rx_other_errors += 1
+            _reset_parser(parser)
+        if datagram and parser.buf_len() > 0:
+            self.stats.rx_truncated += 1
+            _reset_parser(parser)
+        return out
+
+    def forget_stream(self, stream: Any) -> None:
+        if stream is not None:
+            self._parsers.pop(stream, None)
+
+    def _classify(self, m: MAVLinkMessage, out: list[MAVLinkMessage]) -> None:
+        if isinstance(m, mavlink.MAVLink_bad_data):
+            reason = str(getattr(m, "reason", "")).lower()
+            if "prefix" in reason:
+                self.stats.rx_bad_prefix += 1
+            elif "crc" in reason:
+                self.stats.rx_bad_crc += 1
+            elif "signature" in reason:
+                self.stats.rx_bad_signature += 1
+            elif "length" in reason or "incompat" in reason or "unpack" in reason:
+                self.stats.rx_bad_length += 1
+            else:
+                self.stats.rx_other_errors += 1
+            return
+        if isinstance(m, mavlink.MAVLink_unknown) or m.get_type() == "UNKNOWN":
+            self.stats.rx_unknown_id += 1
+            return
+        hdr = m.get_header()
+        key = (hdr.srcSystem, hdr.srcComponent)
+        last = self._last_seq.get(key)
+        if last is not None:
+            gap = (hdr.seq - last - 1) % 256
+            if gap < 128:  # a large "gap" is a reordered or repeated frame, not loss
+                self.stats.rx_seq_lost += gap
+        self._last_seq[key] = hdr.seq
+        self.stats.rx_messages += 1
+        out.append(m)
+
+
+def _reset_parser(mav: Any) -> None:
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False

@@ -1,0 +1,295 @@
+"""Asyncio byte transports for MAVLink links, made from a `LinkUrl`.
+
+A transport moves bytes only; framing is the codec's job. `on_bytes(data, peer)` is called for
+every datagram / stream chunk. `send(data)` never blocks: a datagram link with no peer yet, or a
+stream link that is down, drops the bytes and counts them. Stream transports (tcp, serial)
+reconnect on their own with a capped back-off; `tcpin` serves any number of clients.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+from collections.abc import Callable
+from typing import Any
+
+from flightd.link.url import LinkUrl, Scheme
+from flightd.log import get_logger
+
+OnBytes = Callable[[bytes, Any], None]
+
+RECONNECT_MIN_S = 0.2  # first retry after a stream link drops
+RECONNECT_MAX_S = 5.0  # cap of the exponential back-off
+TCP_CONNECT_TIMEOUT_S = 3.0  # one connect attempt
+
+log = get_logger("flightd.link.transport")
+
+
+class Transport:
+    """Base: counters and the callback; subclasses implement `start`, `send`, `close`."""
+
+    datagram = False
+
+    def __init__(self, url: LinkUrl, on_bytes: OnBytes) -> None:
+        self.url = url
+        self.on_bytes = on_bytes
+        self.tx_dropped = 0
+        self.connects = 0
+        self.connected = asyncio.Event()
+
+    async def start(self) -> None:
+        raise NotImplementedError
+
+    def send(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    async def close(self) -> None:
+        raise NotImplementedError
+
+    def _deliver(self, data: bytes, peer: Any) -> None:
+        try:
+            self.on_bytes(data, peer)
+        except Exception:  # a bug downstream must not kill the socket reader
+            log.exception("on_bytes handler failed", url=str(self.url))
+
+
+class _DatagramProtocol(asyncio.DatagramProtocol):
+    def __init__(self, owner: UdpTransport) -> None:
+        self.owner = owner
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.owner._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable on loopback when nobody listens yet: expected, just count it.
+        self.owner.tx_errors += 1
+
+
+class UdpTransport(Transport):
+    """udpin: bound, replies to the most recent sender. udpout: sends to a fixed address."""
+
+    datagram = True
+
+    def __init__(self, url: LinkUrl, on_bytes: OnBytes, *, bind_port_for_out: int = 0) -> None:
+        super().__init__(url, on_bytes)
+        self._tr: asyncio.DatagramTransport | None = None
+        self.peer: tuple[str, int] | None = None
+        self.tx_errors = 0
+        self._bind_port_for_out = bind_port_for_out
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        assert self._tr is not None
+        return self._tr.get_extra_info("sockname")[:2]  # type: ignore[no-any-return]
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        if self.url.scheme is Scheme.UDPIN:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((self.url.host, self.url.port))
+        else:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind(("127.0.0.1" if self.url.host.startswith("127.") else "0.0.0.0", self._bind_port_for_out))
+            self.peer = (self.url.host, self.url.port)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.setblocking(False)
+        self._tr, _ = await loop.create_datagram_endpoint(lambda: _DatagramProtocol(self), sock=sock)
+        self.connects += 1
+        if self.peer is not None:
+            self.connected.set()
+
+    def _on_datagram(self, data: bytes, addr: Any) -> None:
+        if self.url.scheme is Scheme.UDPIN:
+            peer = (addr[0], addr[1])
+            if peer != self.peer:
+                self.peer = peer
+                self.connected.set()
+        elif (addr[0], addr[1]) != self.peer:
+            return  # udpout hears only its own peer
+        self._deliver(data, addr)
+
+    def send(self, data: bytes) -> None:
+        if self._tr is None or self.peer is None or self._tr.is_closing():
+            self.tx_dropped += 1
+            return
+        self._tr.sendto(data, self.peer)
+
+    def send_to(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self._tr is None or self._tr.is_closing():
+            self.tx_dropped += 1
+            return
+        self._tr.sendto(data, addr)
+
+    async def close(self) -> None:
+        if self._tr is not None:
+            self._tr.close()
+            self._tr = None
+
+
+class _StreamProtocol(asyncio.Protocol):
+    def __init__(self, on_data: Callable[[bytes], None], on_lost: Callable[[], None]) -> None:
+        self._on_data = on_data
+        self._on_lost = on_lost
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def data_received(self, data: bytes) -> None:
+        self._on_data(data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._on_lost()
+
+
+class _ReconnectingStream(Transport):
+    """A client stream (tcp, serial) kept up by a background task."""
+
+    def __init__(self, url: LinkUrl, on_bytes: OnBytes) -> None:
+        super().__init__(url, on_bytes)
+        self._proto: _StreamProtocol | None = None
+        self._lost = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self._closing = False
+
+    async def _open(self) -> _StreamProtocol:
+        raise NotImplementedError
+
+    async def start(self) -> None:
+        self._task = asyncio.create_task(self._keep_up(), name=f"transport {self.url}")
+
+    async def _keep_up(self) -> None:
+        backoff = RECONNECT_MIN_S
+        while not self._closing:
+            try:
+                self._lost.clear()
+                self._proto = await self._open()
+                self.connects += 1
+                self.connected.set()
+                log.info("link transport up", url=str(self.url), connects=self.connects)
+                backoff = RECONNECT_MIN_S
+                await self._lost.wait()
+                log.warning("link transport lost", url=str(self.url))
+            except (OSError, TimeoutError) as e:
+                log.debug("link transport connect failed", url=str(self.url), error=str(e))
+            self.connected.clear()
+            self._proto = None
+            if self._closing:
+                return
+            await asyncio.sleep(backoff)
+            backoff = min(RECONNECT_MAX_S, backoff * 2)
+
+    def _make_protocol(self) -> _StreamProtocol:
+        return _StreamProtocol(lambda d: self._deliver(d, None), self._lost.set)
+
+    def send(self, data: bytes) -> None:
+        p = self._proto
+        if p is None or p.transport is None or p.transport.is_closing():
+            self.tx_dropped += 1
+            return
+        p.transport.write(data)
+
+    def drop(self) -> None:
+        """Force a reconnect (used when the link layer declares the peer lost)."""
+        p = self._proto
+        if p is not None and p.transport is not None:
+            p.transport.close()
+
+    async def close(self) -> None:
+        self._closing = True
+        self.drop()
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+
+
+class TcpClientTransport(_ReconnectingStream):
+    async def _open(self) -> _StreamProtocol:
+        loop = asyncio.get_running_loop()
+        async with asyncio.timeout(TCP_CONNECT_TIMEOUT_S):
+            _, proto = await loop.create_connection(self._make_protocol, self.url.host, self.url.port)
+        return proto
+
+
+class SerialTransport(_ReconnectingStream):
+    async def _open(self) -> _StreamProtocol:
+        import serial_asyncio  # type: ignore[import-untyped]
+
+        loop = asyncio.get_running_loop()
+        _, proto = await serial_asyncio.create_serial_connection(
+            loop, self._make_protocol, self.url.device, baudrate=self.url.baud
+        )
+        return proto  # type: ignore[no-any-return]
+
+
+class TcpServerTransport(Transport):
+    """tcpin: any number of clients; bytes sent go to all of them."""
+
+    def __init__(self, url: LinkUrl, on_bytes: OnBytes) -> None:
+        super().__init__(url, on_bytes)
+        self._server: asyncio.Server | None = None
+        self._clients: set[asyncio.Transport] = set()
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+
+        def factory() -> asyncio.Protocol:
+            holder: dict[str, asyncio.Transport] = {}
+
+            def on_data(d: bytes) -> None:
+                self._deliver(d, holder.get("t"))
+
+            def on_lost() -> None:
+                t = holder.get("t")
+                if t is not None:
+                    self._clients.discard(t)
+                if not self._clients:
+                    self.connected.clear()
+
+            proto = _StreamProtocol(on_data, on_lost)
+            orig = proto.connection_made
+
+            def made(transport: asyncio.BaseTransport) -> None:
+                orig(transport)
+                holder["t"] = transport  # type: ignore[assignment]
+                self._clients.add(transport)  # type: ignore[arg-type]
+                self.connects += 1
+                self.connected.set()
+
+            proto.connection_made = made  # type: ignore[method-assign]
+            return proto
+
+        self._server = await loop.create_server(factory, self.url.host, self.url.port, reuse_address=True)
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        assert self._server is not None
+        return self._server.sockets[0].getsockname()[:2]  # type: ignore[no-any-return]
+
+    def send(self, data: bytes) -> None:
+        if not self._clients:
+            self.tx_dropped += 1
+            return
+        for c in list(self._clients):
+            if not c.is_closing():
+                c.write(data)
+
+    async def close(self) -> None:
+        for c in list(self._clients):
+            c.close()
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+
+
+def make_transport(url: LinkUrl, on_bytes: OnBytes) -> Transport:
+    if url.scheme in (Scheme.UDPIN, Scheme.UDPOUT):
+        return UdpTransport(url, on_bytes)
+    if url.scheme is Scheme.TCP:
+        return TcpClientTransport(url, on_bytes)
+    if url.scheme is Scheme.TCPIN:
+        return TcpServerTransport(url, on_bytes)
+    return SerialTransport(url, on_bytes)

@@ -1,0 +1,149 @@
+"""Every message that travels between flightd's tasks.
+
+Frames and conventions (stated once, used everywhere):
+- world: the autopilot's local NED frame (x north, y east, z down), metres;
+- body: FRD (x forward, y right, z down);
+- camera: OpenCV optical frame (x right, y down, z forward);
+- quaternions (w, x, y, z), Hamilton, rotating body vectors into the world (as MAVLink sends them);
+- `t_s`: seconds on the daemon's clock, which is the autopilot's boot clock as estimated through
+  TIMESYNC (see flightd.clock). Names carry their unit and frame: `p_ned_m`, `w_frd_radps`.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+ZERO3: Vec3 = (0.0, 0.0, 0.0)
+IDENTITY_Q: Quat = (1.0, 0.0, 0.0, 0.0)
+
+
+class Autopilot(enum.StrEnum):
+    PX4 = "px4"
+    ARDUPILOT = "ardupilot"
+    GENERIC = "generic"
+
+
+@dataclass(frozen=True, slots=True)
+class Odometry:
+    """Vehicle state, world NED. Published by link/ at the odometry rate, read by control/."""
+
+    t_s: float
+    p_ned_m: Vec3
+    v_ned_mps: Vec3
+    q_wxyz: Quat
+    w_frd_radps: Vec3
+    source: str = "odometry"  # "odometry" (ODOMETRY) or "composed" (LOCAL_POSITION_NED + attitude)
+    reset_counter: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleStatus:
+    """What the autopilot says of itself (HEARTBEAT, EXTENDED_SYS_STATE)."""
+
+    t_s: float
+    autopilot: Autopilot
+    armed: bool
+    mode: str  # human-readable, e.g. "OFFBOARD", "POSCTL", "GUIDED"
+    custom_mode: int
+    base_mode: int
+    system_status: int
+    landed_state: int = 0  # MAV_LANDED_STATE, 0 = unknown
+
+
+@dataclass(frozen=True, slots=True)
+class LinkStatus:
+    """Health of the autopilot link. Published by link/ whenever it changes and once a second."""
+
+    t_s: float
+    connected: bool
+    autopilot: Autopilot | None
+    target_system: int
+    target_component: int
+    rx_messages: int
+    rx_errors: int
+    rx_dropped_seq: int
+    tx_messages: int
+    clock_rate: float
+    reconnects: int
+
+
+class SetpointKind(enum.StrEnum):
+    ACCELERATION = "acceleration"
+    VELOCITY = "velocity"
+    POSITION = "position"
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """One command for the autopilot, world NED. Published by control/, sent by link/.
+
+    Fields that do not apply to `kind` are ignored by the encoder (and masked out on the wire).
+    """
+
+    t_s: float
+    kind: SetpointKind
+    a_ned_mps2: Vec3 = ZERO3
+    v_ned_mps: Vec3 = ZERO3
+    p_ned_m: Vec3 = ZERO3
+    yaw_rad: float = 0.0
+    q_wxyz: Quat | None = None  # attitude target (fully actuated vehicle); None leaves attitude to yaw_rad
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class ServoCommand:
+    """Camera/end-effector arm tilt command."""
+
+    t_s: float
+    angle_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class ServoState:
+    """Arm tilt as reported back by the autopilot (SERVO_OUTPUT_RAW / ACTUATOR_OUTPUT_STATUS)."""
+
+    t_s: float
+    angle_rad: float
+
+
+class ControlMode(enum.StrEnum):
+    IDLE = "idle"  # no setpoints streamed
+    ENTERING = "entering"  # streaming hold setpoints before asking for offboard / guided
+    ACTIVE = "active"  # offboard/guided and following the plan
+    HOLD = "hold"  # safe hold: zero acceleration + damping at the last good position
+    DONE = "done"
+
+
+@dataclass(frozen=True, slots=True)
+class ControlState:
+    """What the control loop is doing and why. Published by control/ on every change and at 10 Hz."""
+
+    t_s: float
+    mode: ControlMode
+    reason: str
+    step_index: int = -1
+    step_name: str = ""
+    hold_p_ned_m: Vec3 = ZERO3
+    loop_rate_hz: float = 0.0
+
+
+class OperatorCommandKind(enum.StrEnum):
+    ENGAGE = "engage"  # start (or resume) the plan
+    HOLD = "hold"  # stop and hold here
+    MOVE = "move"  # hold at the current hold point + offset
+    LAND = "land"
+
+
+@dataclass(frozen=True, slots=True)
+class OperatorCommand:
+    """From the operator (console, CLI, signal). Queued: every one is seen."""
+
+    t_s: float
+    kind: OperatorCommandKind
+    offset_ned_m: Vec3 = ZERO3
+    source: str = "operator"
+    extra: dict[str, float] = field(default_factory=dict)
