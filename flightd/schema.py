@@ -32,8 +32,8 @@ class ConfigError(ValueError):
 def param(
     default: Any,
     unit: str = "",
-    min: float | None = None,  # noqa: A002  (reads naturally at the declaration site)
-    max: float | None = None,  # noqa: A002
+    min: float | None = None,
+    max: float | None = None,
     doc: str = "",
     *,
     choices: tuple[Any, ...] | None = None,
@@ -171,7 +171,8 @@ def _convert(tp: Any, value: Any, meta: Mapping[str, Any], source: str, path: st
             if len(value) != len(args):
                 raise ConfigError(f"{where} = {value!r} must have {len(args)} elements")
             return tuple(
-                _convert(a, v, meta, source, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True))
+                _convert(a, v, meta, source, f"{path}[{i}]")
+                for i, (a, v) in enumerate(zip(args, value, strict=True))
             )
         item_t = args[0] if args else Any
         items = [_convert(item_t, v, meta, source, f"{path}[{i}]") for i, v in enumerate(value)]
@@ -207,8 +208,10 @@ def describe(cls: type[Any], prefix: str = "") -> list[dict[str, Any]]:
         if dataclasses.is_dataclass(tp):
             rows.extend(describe(tp, key))  # type: ignore[arg-type]
             continue
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+        default = (
+            f.default
+            if f.default is not dataclasses.MISSING
+            else (f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
         )
         rows.append(
             {

@@ -14,9 +14,9 @@ from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402  (MAVLINK20 first)
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from flightd.link.signing import (  # noqa: E402
+from flightd.link.signing import (
     MSG_ID_RADIO_STATUS,
     SigningConfig,
     UnsignedPolicy,

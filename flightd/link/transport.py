@@ -91,7 +91,9 @@ class UdpTransport(Transport):
             sock.bind((self.url.host, self.url.port))
         else:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sock.bind(("127.0.0.1" if self.url.host.startswith("127.") else "0.0.0.0", self._bind_port_for_out))
+            sock.bind(
+                ("127.0.0.1" if self.url.host.startswith("127.") else "0.0.0.0", self._bind_port_for_out)
+            )
             self.peer = (self.url.host, self.url.port)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         sock.setblocking(False)

@@ -1,10 +1,10 @@
 """Connection URLs, as MAVProxy and mavutil spell them.
 
-  udpin:HOST:PORT    bind HOST:PORT, answer whoever sent last (what an autopilot's SITL streams to)
-  udpout:HOST:PORT   send to HOST:PORT from an ephemeral port, hear its replies
-  tcp:HOST:PORT      connect to a TCP server (reconnects when it drops)
-  tcpin:HOST:PORT    listen for TCP clients
-  serial:DEVICE:BAUD serial port, e.g. serial:/dev/ttyTHS1:921600
+udpin:HOST:PORT    bind HOST:PORT, answer whoever sent last (what an autopilot's SITL streams to)
+udpout:HOST:PORT   send to HOST:PORT from an ephemeral port, hear its replies
+tcp:HOST:PORT      connect to a TCP server (reconnects when it drops)
+tcpin:HOST:PORT    listen for TCP clients
+serial:DEVICE:BAUD serial port, e.g. serial:/dev/ttyTHS1:921600
 """
 
 from __future__ import annotations
@@ -52,20 +52,25 @@ def parse_url(url: str) -> LinkUrl:
     try:
         scheme = Scheme(scheme_s.lower())
     except ValueError:
-        raise UrlError(f"connection URL {url!r}: unknown scheme {scheme_s!r}, expected one of {allowed}") from None
+        raise UrlError(
+            f"connection URL {url!r}: unknown scheme {scheme_s!r}, expected one of {allowed}"
+        ) from None
     if rest.startswith("//"):
         rest = rest[2:]
+    what = "DEVICE:BAUD" if scheme is Scheme.SERIAL else "HOST:PORT"
     if ":" not in rest:
-        what = "DEVICE:BAUD" if scheme is Scheme.SERIAL else "HOST:PORT"
         raise UrlError(f"connection URL {url!r}: expected {scheme}:{what}")
     left, num_s = rest.rsplit(":", 1)
     try:
         num = int(num_s)
     except ValueError:
-        raise UrlError(f"connection URL {url!r}: {num_s!r} is not a number") from None
+        number = "baud" if scheme is Scheme.SERIAL else "port"
+        raise UrlError(
+            f"connection URL {url!r}: {number} {num_s!r} is not a number (expected {scheme}:{what})"
+        ) from None
     if scheme is Scheme.SERIAL:
         if not left:
-            raise UrlError(f"connection URL {url!r}: empty serial device")
+            raise UrlError(f"connection URL {url!r}: empty serial device (expected {scheme}:{what})")
         if not 300 <= num <= 12_000_000:
             raise UrlError(f"connection URL {url!r}: baud {num} outside [300, 12000000]")
         return LinkUrl(scheme, device=left, baud=num)

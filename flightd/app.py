@@ -1,0 +1,106 @@
+"""Wiring: `build()` is the only place that knows the whole task graph; `App.run()` runs it.
+
+Tasks run under one asyncio.TaskGroup, so a crashed task ends the daemon loudly. The shutdown
+trigger (SIGTERM / SIGINT in the CLI) makes the control loop hold and asks the autopilot to hold
+before the tasks are cancelled.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+from flightd.bus import Bus
+from flightd.clock import LinkClock
+from flightd.config import Profile
+from flightd.control.core import ControlCore, CoreConfig
+from flightd.control.limits import Limits
+from flightd.control.loop import ControlTask
+from flightd.control.plan import PlanStep
+from flightd.link.connection import LinkConfig, MavlinkConnection
+from flightd.link.flavours import ServoMapping
+from flightd.link.signing import SigningConfig, UnsignedPolicy, load_key
+from flightd.log import get_logger
+from flightd.msgs import SetpointKind
+
+log = get_logger("flightd.app")
+
+
+def link_config(profile: Profile) -> LinkConfig:
+    ap = profile.autopilot
+    signing = None
+    if ap.signing.key_file:
+        signing = SigningConfig(
+            key=load_key(ap.signing.key_file), link_id=ap.signing.link_id,
+            sign_outgoing=ap.signing.sign_outgoing, unsigned=UnsignedPolicy(ap.signing.unsigned))
+    s = profile.servo
+    servo = ServoMapping(
+        servo_instance=s.servo_instance, actuator_index=s.actuator_index, method=s.method,
+        angle_min_rad=math.radians(s.angle_min_deg), angle_max_rad=math.radians(s.angle_max_deg),
+        pwm_min_us=s.pwm_min_us, pwm_max_us=s.pwm_max_us)
+    return LinkConfig(
+        url=ap.url, system_id=ap.system_id, component_id=ap.component_id, target_system=ap.target_system,
+        heartbeat_timeout_s=ap.heartbeat_timeout_s, odometry_rate_hz=ap.odometry_rate_hz,
+        attitude_rate_hz=ap.attitude_rate_hz, imu_rate_hz=ap.imu_rate_hz, signing=signing, servo=servo)
+
+
+def core_config(profile: Profile) -> CoreConfig:
+    c = profile.control
+    return CoreConfig(
+        setpoint_kind=SetpointKind(c.setpoint_kind), kp_pos=c.gains.kp_pos, kd_vel=c.gains.kd_vel,
+        kp_vel_mode=c.gains.kp_vel_mode,
+        limits=Limits(c.limits.max_accel_mps2, c.limits.max_velocity_mps, math.radians(c.limits.max_tilt_deg),
+                      c.limits.max_altitude_m),
+        odometry_timeout_s=c.odometry_timeout_s, offboard_entry_s=c.offboard_entry_s,
+        request_retry_s=c.request_retry_s, auto_engage=c.auto_engage, max_offset_m=c.limits.max_offset_m)
+
+
+def plan_steps(profile: Profile) -> list[PlanStep]:
+    return [PlanStep(s.action, s.duration_s, s.altitude_m, s.offset_ned_m, s.speed_mps, s.tolerance_m, s.timeout_s)
+            for s in profile.control.plan]
+
+
+@dataclass
+class App:
+    profile: Profile
+    bus: Bus
+    clock: LinkClock
+    link: MavlinkConnection
+    control: ControlTask
+
+    async def run(self, shutdown_trigger: Callable[[], Awaitable[object]]) -> None:
+        await self.link.start()
+        try:
+            async with asyncio.TaskGroup() as tg:
+                control = tg.create_task(self.control.run(), name="control loop")
+                stopper = tg.create_task(shutdown_trigger(), name="shutdown trigger")  # type: ignore[arg-type]
+                try:
+                    await self.link.wait_heartbeat(self.profile.autopilot.connect_timeout_s)
+                except TimeoutError:
+                    log.error("no autopilot heartbeat", url=self.profile.autopilot.url,
+                              timeout_s=self.profile.autopilot.connect_timeout_s)
+                    control.cancel()
+                    stopper.cancel()
+                    raise
+                await stopper
+                log.info("shutting down: holding first")
+                await self.control.shutdown_hold()
+                control.cancel()
+        finally:
+            with contextlib.suppress(Exception):
+                await self.link.close()
+            log.info("stopped", link=self.link.status(), control=self.control.status())
+
+
+def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
+    bus = Bus()
+    clock = clock or LinkClock()
+    link = MavlinkConnection(link_config(profile), bus, clock)
+    core = ControlCore(core_config(profile), plan_steps(profile))
+    servo = math.radians(profile.servo.initial_angle_deg) if profile.servo.enabled else None
+    control = ControlTask(core, link, bus, clock, setpoint_rate_hz=profile.control.setpoint_rate_hz,
+                          odometry_timeout_s=profile.control.odometry_timeout_s, servo_angle_rad=servo)
+    return App(profile, bus, clock, link, control)

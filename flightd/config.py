@@ -1,0 +1,140 @@
+"""The daemon's profile: every parameter declared once with unit, range, default and reason.
+
+A profile YAML (profiles/*.yaml) holds only overrides. `load_profile(path)` validates every key,
+type and range and raises ConfigError naming the file, the key path and what is allowed.
+Constraints between parameters live in `Profile.validate()`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from flightd.schema import ConfigError, load, param, read_yaml, section
+
+
+@dataclass(frozen=True)
+class SigningSection:
+    key_file: str | None = param(None, doc="32-byte key (raw, hex or passphrase); unset = no signing")
+    link_id: int = param(0, "", 0, 255, "MAVLink 2 signing link id of this link")
+    sign_outgoing: bool = param(True, doc="sign what we send")
+    unsigned: str = param("reject", doc="what to do with unsigned input", choices=("reject", "accept"))
+
+
+@dataclass(frozen=True)
+class AutopilotSection:
+    url: str = param("udpin:127.0.0.1:14540", doc="autopilot link URL (udpin/udpout/tcp/tcpin/serial)")
+    system_id: int = param(1, "", 1, 255, "our MAVLink system id (a companion shares the vehicle's)")
+    component_id: int = param(191, "", 1, 255, "our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)")
+    target_system: int = param(0, "", 0, 255, "autopilot system id; 0 = the first one heard")
+    heartbeat_timeout_s: float = param(3.0, "s", 0.5, 30.0, "link declared lost after this silence")
+    connect_timeout_s: float = param(60.0, "s", 1.0, 3600.0, "give up start-up if no autopilot by then")
+    odometry_rate_hz: float = param(200.0, "Hz", 10.0, 500.0, "requested ODOMETRY / LOCAL_POSITION_NED rate")
+    attitude_rate_hz: float = param(200.0, "Hz", 10.0, 500.0, "ArduPilot: ATTITUDE_QUATERNION rate")
+    imu_rate_hz: float = param(50.0, "Hz", 0.0, 500.0, "HIGHRES_IMU rate (body rates for composed odometry)")
+    signing: SigningSection = section(SigningSection)
+
+
+@dataclass(frozen=True)
+class ServoSection:
+    enabled: bool = param(True, doc="command the camera-arm tilt servo")
+    method: str = param("auto", doc="auto per autopilot", choices=("auto", "set_servo", "set_actuator"))
+    servo_instance: int = param(9, "", 1, 16, "MAV_CMD_DO_SET_SERVO output number")
+    actuator_index: int = param(1, "", 1, 6, "MAV_CMD_DO_SET_ACTUATOR slot")
+    angle_min_deg: float = param(-90.0, "deg", -180.0, 180.0, "arm angle at minimum PWM")
+    angle_max_deg: float = param(90.0, "deg", -180.0, 180.0, "arm angle at maximum PWM")
+    pwm_min_us: int = param(1000, "us", 500, 2500, "PWM at angle_min_deg")
+    pwm_max_us: int = param(2000, "us", 500, 2500, "PWM at angle_max_deg")
+    initial_angle_deg: float = param(0.0, "deg", -180.0, 180.0, "tilt commanded at start")
+
+    def validate(self) -> None:
+        if self.angle_max_deg <= self.angle_min_deg:
+            raise ConfigError(f"servo.angle_max_deg ({self.angle_max_deg}) must exceed angle_min_deg")
+        if self.pwm_max_us <= self.pwm_min_us:
+            raise ConfigError(f"servo.pwm_max_us ({self.pwm_max_us}) must exceed pwm_min_us")
+        if not self.angle_min_deg <= self.initial_angle_deg <= self.angle_max_deg:
+            raise ConfigError("servo.initial_angle_deg must lie within [angle_min_deg, angle_max_deg]")
+
+
+@dataclass(frozen=True)
+class LimitsSection:
+    max_accel_mps2: float = param(3.0, "m/s^2", 0.1, 20.0, "clamp of the commanded acceleration norm", tunable=True)
+    max_velocity_mps: float = param(1.0, "m/s", 0.05, 15.0, "clamp of commanded and reference speed", tunable=True)
+    max_tilt_deg: float = param(30.0, "deg", 0.0, 90.0, "attitude command tilt limit", tunable=True)
+    max_altitude_m: float = param(20.0, "m", 0.5, 500.0, "position references above this are refused")
+    max_offset_m: float = param(10.0, "m", 0.1, 1000.0, "scripted moves farther than this from home are refused")
+
+
+@dataclass(frozen=True)
+class GainsSection:
+    kp_pos: float = param(2.0, "1/s^2", 0.0, 50.0, "position error -> acceleration", tunable=True)
+    kd_vel: float = param(2.5, "1/s", 0.0, 50.0, "velocity error -> acceleration (damping)", tunable=True)
+    kp_vel_mode: float = param(1.0, "1/s", 0.0, 20.0, "position error -> velocity in velocity mode", tunable=True)
+
+
+@dataclass(frozen=True)
+class StepSection:
+    """One step of a scripted plan."""
+
+    action: str = param("hold", doc="what to do", choices=("takeoff", "hold", "move", "land"))
+    duration_s: float = param(0.0, "s", 0.0, 3600.0, "hold: how long")
+    altitude_m: float = param(1.5, "m", 0.1, 100.0, "takeoff: height above the start point")
+    offset_ned_m: tuple[float, float, float] = param((0.0, 0.0, 0.0), "m", -1000.0, 1000.0, "move: offset")
+    speed_mps: float = param(0.5, "m/s", 0.01, 15.0, "move/takeoff: reference speed")
+    tolerance_m: float = param(0.1, "m", 0.005, 5.0, "move/takeoff: done when this close")
+    timeout_s: float = param(60.0, "s", 1.0, 3600.0, "move/takeoff: give up after")
+
+
+@dataclass(frozen=True)
+class ControlSection:
+    setpoint_kind: str = param("acceleration", doc="what is streamed", choices=("acceleration", "velocity"))
+    setpoint_rate_hz: float = param(50.0, "Hz", 2.0, 500.0, "setpoint stream rate (PX4 needs > 2 Hz)")
+    odometry_timeout_s: float = param(0.2, "s", 0.01, 5.0, "odometry older than this commands a hold")
+    offboard_entry_s: float = param(0.5, "s", 0.1, 10.0, "setpoints streamed before asking for offboard")
+    request_retry_s: float = param(1.0, "s", 0.2, 10.0, "arm / mode requests repeated this often")
+    auto_engage: bool = param(False, doc="arm, enter offboard and start the plan without an operator")
+    gains: GainsSection = section(GainsSection)
+    limits: LimitsSection = section(LimitsSection)
+    plan: list[StepSection] = field(default_factory=list)
+
+    def validate(self) -> None:
+        for i, step in enumerate(self.plan):
+            if step.action == "move" and math.dist(step.offset_ned_m, (0, 0, 0)) > self.limits.max_offset_m:
+                raise ConfigError(f"control.plan[{i}].offset_ned_m exceeds limits.max_offset_m")
+            if step.action == "takeoff" and step.altitude_m > self.limits.max_altitude_m:
+                raise ConfigError(f"control.plan[{i}].altitude_m exceeds limits.max_altitude_m")
+
+
+@dataclass(frozen=True)
+class LogSection:
+    level: str = param("info", doc="log level", choices=("debug", "info", "warning", "error"))
+    json: bool | None = param(None, doc="JSON lines; unset = JSON unless on a terminal")
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str = param("unnamed", doc="what this profile is for")
+    autopilot: AutopilotSection = section(AutopilotSection)
+    servo: ServoSection = section(ServoSection)
+    control: ControlSection = section(ControlSection)
+    log: LogSection = section(LogSection)
+
+
+def load_profile(path: str | Path, overrides: dict[str, Any] | None = None) -> Profile:
+    """Load and validate a profile file; `overrides` (nested dict) wins over the file."""
+    data = read_yaml(path)
+    if overrides:
+        data = _merge(data, overrides)
+    return load(Profile, data, source=str(path))
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out

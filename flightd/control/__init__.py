@@ -1,0 +1,1 @@
+"""Control: limits, the scripted plan, the control-loop core and its async task."""

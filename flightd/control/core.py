@@ -1,0 +1,252 @@
+"""The control-loop core (pure): one `step()` per odometry sample, or per missed deadline.
+
+Inputs: time, the latest odometry (None when none arrived in time), what the autopilot says of
+itself, whether the link is up, and at most one operator command. Outputs: the setpoint to stream
+(always finite and within limits), the autopilot requests to make (arm, offboard, hold, land) and
+the control state with its reason.
+
+Modes: IDLE (nothing streamed) -> ENTERING (hold setpoints stream; arm and ask for offboard once
+they have streamed for `offboard_entry_s`) -> ACTIVE (the plan runs) -> DONE (holds the last point).
+HOLD is entered from any streaming mode when odometry goes stale, the link drops, the autopilot
+leaves offboard, a plan step fails or the operator says so; it is left only by an operator ENGAGE.
+Until real motion policies exist the controller is a PD on position around the plan reference.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+from flightd.control.limits import Limits, enforce
+from flightd.control.plan import PlanRunner, PlanStep
+from flightd.geometry import is_finite_vec, quat_from_yaw, yaw_from_quat
+from flightd.msgs import (
+    ZERO3,
+    ControlMode,
+    ControlState,
+    Odometry,
+    OperatorCommand,
+    OperatorCommandKind,
+    Setpoint,
+    SetpointKind,
+    Vec3,
+    VehicleStatus,
+)
+
+
+class Request(enum.StrEnum):
+    ARM = "arm"
+    OFFBOARD = "offboard"
+    HOLD_MODE = "hold_mode"
+    LAND_MODE = "land_mode"
+
+
+@dataclass(frozen=True, slots=True)
+class CoreConfig:
+    setpoint_kind: SetpointKind
+    kp_pos: float
+    kd_vel: float
+    kp_vel_mode: float
+    limits: Limits
+    odometry_timeout_s: float
+    offboard_entry_s: float
+    request_retry_s: float
+    auto_engage: bool
+    max_offset_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    setpoint: Setpoint | None
+    requests: tuple[Request, ...]
+    state: ControlState
+    changed: bool
+    note: str = ""  # what the limit gate changed, if anything
+
+
+class ControlCore:
+    def __init__(self, config: CoreConfig, plan: list[PlanStep]) -> None:
+        self.cfg = config
+        self.plan_steps = plan
+        self.mode = ControlMode.IDLE
+        self.reason = "waiting for engage" if not config.auto_engage else "waiting for link and odometry"
+        self.hold_p: Vec3 = ZERO3
+        self.hold_yaw = 0.0
+        self.runner: PlanRunner | None = None
+        self._entering_since: float | None = None
+        self._last_request_t: dict[Request, float] = {}
+        self._last_odom: Odometry | None = None
+        self._last_t: float | None = None
+        self._engaged = config.auto_engage
+        self.rejected_odometry = 0
+        self.limited = 0
+
+    # --- helpers ----------------------------------------------------------------------------------
+
+    def _set(self, mode: ControlMode, reason: str) -> bool:
+        if mode is self.mode and reason == self.reason:
+            return False
+        self.mode, self.reason = mode, reason
+        return True
+
+    def _due(self, req: Request, t_s: float) -> bool:
+        last = self._last_request_t.get(req)
+        if last is None or t_s - last >= self.cfg.request_retry_s:
+            self._last_request_t[req] = t_s
+            return True
+        return False
+
+    def _fresh(self, t_s: float, odom: Odometry | None) -> Odometry | None:
+        if odom is not None:
+            if not (is_finite_vec(odom.p_ned_m) and is_finite_vec(odom.v_ned_mps) and is_finite_vec(odom.q_wxyz)
+                    and math.isfinite(odom.t_s)):
+                self.rejected_odometry += 1
+                odom = None
+            else:
+                self._last_odom = odom
+        last = self._last_odom
+        if last is None or t_s - last.t_s > self.cfg.odometry_timeout_s:
+            return None
+        return last
+
+    def _enter_hold(self, reason: str, odom: Odometry | None) -> bool:
+        if odom is not None and self.mode is not ControlMode.HOLD:
+            self.hold_p = odom.p_ned_m
+        return self._set(ControlMode.HOLD, reason)
+
+    def _pd(self, t_s: float, odom: Odometry, p_ref: Vec3, v_ref: Vec3, yaw: float, why: str) -> Setpoint:
+        c = self.cfg
+        e_p = (p_ref[0] - odom.p_ned_m[0], p_ref[1] - odom.p_ned_m[1], p_ref[2] - odom.p_ned_m[2])
+        q = quat_from_yaw(yaw)
+        if c.setpoint_kind is SetpointKind.VELOCITY:
+            v = (v_ref[0] + c.kp_vel_mode * e_p[0], v_ref[1] + c.kp_vel_mode * e_p[1],
+                 v_ref[2] + c.kp_vel_mode * e_p[2])
+            return Setpoint(t_s, SetpointKind.VELOCITY, ZERO3, v, p_ref, yaw, q, why)
+        e_v = (v_ref[0] - odom.v_ned_mps[0], v_ref[1] - odom.v_ned_mps[1], v_ref[2] - odom.v_ned_mps[2])
+        a = tuple(c.kp_pos * e_p[i] + c.kd_vel * e_v[i] for i in range(3))
+        return Setpoint(t_s, SetpointKind.ACCELERATION, a, v_ref, p_ref, yaw, q, why)  # type: ignore[arg-type]
+
+    @staticmethod
+    def _blind_hold(t_s: float, p: Vec3, yaw: float, why: str) -> Setpoint:
+        # Without fresh odometry we cannot damp ourselves: ask for zero velocity, the autopilot damps.
+        return Setpoint(t_s, SetpointKind.VELOCITY, ZERO3, ZERO3, p, yaw, None, why)
+
+    # --- the step ---------------------------------------------------------------------------------
+
+    def step(self, t_s: float, odom: Odometry | None, vehicle: VehicleStatus | None, link_ok: bool,
+             command: OperatorCommand | None = None) -> StepResult:
+        dt = 0.0 if self._last_t is None else max(0.0, min(0.1, t_s - self._last_t))
+        self._last_t = t_s
+        fresh = self._fresh(t_s, odom)
+        changed = False
+        requests: list[Request] = []
+        offboard = vehicle is not None and _is_offboard_mode(vehicle)
+        armed = vehicle is not None and vehicle.armed
+
+        if command is not None:
+            changed |= self._on_command(command, fresh, requests)
+
+        streaming = self.mode in (ControlMode.ENTERING, ControlMode.ACTIVE, ControlMode.DONE)
+        if streaming and not link_ok:
+            changed |= self._enter_hold("autopilot link lost", fresh)
+        elif streaming and fresh is None:
+            changed |= self._enter_hold("odometry stale", None)
+        elif self.mode is ControlMode.ACTIVE and not offboard:
+            mode = vehicle.mode if vehicle is not None else "unknown"
+            changed |= self._enter_hold(f"autopilot left offboard (now {mode})", fresh)
+
+        if self.mode is ControlMode.IDLE and self._engaged and link_ok and fresh is not None:
+            changed |= self._start_entering(t_s, fresh)
+
+        if self.mode is ControlMode.ENTERING and fresh is not None:
+            assert self._entering_since is not None
+            if offboard and armed:
+                if self.runner is None:
+                    self.runner = PlanRunner(self.plan_steps, self.hold_p)
+                else:
+                    self.runner.restart_from(self.hold_p)
+                changed |= self._set(ControlMode.ACTIVE, "offboard active, plan running")
+            else:
+                if not armed and self._due(Request.ARM, t_s):
+                    requests.append(Request.ARM)
+                if t_s - self._entering_since >= self.cfg.offboard_entry_s and not offboard \
+                        and self._due(Request.OFFBOARD, t_s):
+                    requests.append(Request.OFFBOARD)
+
+        sp: Setpoint | None = None
+        if self.mode is ControlMode.ACTIVE and fresh is not None:
+            assert self.runner is not None
+            ref = self.runner.update(t_s, fresh.p_ned_m, dt)
+            if ref.failed:
+                changed |= self._enter_hold(ref.failed, fresh)
+            elif ref.land:
+                requests.append(Request.LAND_MODE)
+                self.hold_p = ref.p_ned_m
+                changed |= self._set(ControlMode.DONE, "plan finished with land")
+            elif ref.finished:
+                self.hold_p = ref.p_ned_m
+                changed |= self._set(ControlMode.DONE, "plan finished, holding")
+            else:
+                sp = self._pd(t_s, fresh, ref.p_ned_m, ref.v_ned_mps, self.hold_yaw, ref.step_name)
+        if sp is None and self.mode in (ControlMode.ENTERING, ControlMode.ACTIVE, ControlMode.DONE,
+                                        ControlMode.HOLD):
+            if fresh is not None:
+                sp = self._pd(t_s, fresh, self.hold_p, ZERO3, self.hold_yaw, self.mode.value)
+            else:
+                sp = self._blind_hold(t_s, self.hold_p, self.hold_yaw, "odometry stale")
+
+        note = ""
+        if sp is not None:
+            sp, note = enforce(sp, self.cfg.limits, self.hold_p)
+            if note:
+                self.limited += 1
+        runner = self.runner
+        state = ControlState(
+            t_s=t_s, mode=self.mode, reason=self.reason,
+            step_index=runner.index if runner else -1,
+            step_name=runner.steps[runner.index].name if runner and runner.index < len(runner.steps) else "",
+            hold_p_ned_m=self.hold_p,
+        )
+        return StepResult(sp, tuple(requests), state, changed, note)
+
+    def _start_entering(self, t_s: float, odom: Odometry) -> bool:
+        self.hold_p = odom.p_ned_m
+        self.hold_yaw = yaw_from_quat(odom.q_wxyz)
+        self._entering_since = t_s
+        self._last_request_t.clear()
+        return self._set(ControlMode.ENTERING, "streaming setpoints before offboard")
+
+    def _on_command(self, cmd: OperatorCommand, fresh: Odometry | None, requests: list[Request]) -> bool:
+        if cmd.kind is OperatorCommandKind.ENGAGE:
+            self._engaged = True
+            if self.mode in (ControlMode.HOLD, ControlMode.IDLE, ControlMode.DONE):
+                if fresh is None:
+                    return self._set(self.mode, "engage refused: no fresh odometry")
+                was_hold = self.mode is ControlMode.HOLD
+                hold_p = self.hold_p
+                changed = self._start_entering(self._last_t or fresh.t_s, fresh)
+                if was_hold:
+                    self.hold_p = hold_p  # resume from where we were holding, not from the drifted pose
+                return changed
+            return False
+        if cmd.kind is OperatorCommandKind.HOLD:
+            changed = self._enter_hold(f"operator hold ({cmd.source})", fresh)
+            requests.append(Request.HOLD_MODE) if cmd.extra.get("autopilot_hold") else None
+            return changed
+        if cmd.kind is OperatorCommandKind.MOVE:
+            off = cmd.offset_ned_m
+            if not is_finite_vec(off) or math.dist(off, ZERO3) > self.cfg.max_offset_m:
+                return self._set(self.mode, f"move refused: offset {off} beyond {self.cfg.max_offset_m} m")
+            self.hold_p = (self.hold_p[0] + off[0], self.hold_p[1] + off[1], self.hold_p[2] + off[2])
+            if self.runner is not None:
+                self.runner.shift(off)
+            return True
+        if cmd.kind is OperatorCommandKind.LAND:
+            requests.append(Request.LAND_MODE)
+            return self._set(ControlMode.DONE, f"operator land ({cmd.source})")
+        return False
+
+
+def _is_offboard_mode(v: VehicleStatus) -> bool:
+    return v.mode in ("OFFBOARD", "GUIDED")

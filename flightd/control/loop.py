@@ -1,0 +1,169 @@
+"""The control-loop task: steps the core on every odometry sample (200 Hz), or when odometry is
+late, and moves its outputs onto the link.
+
+Subscribes: odometry (Odometry), vehicle_status (VehicleStatus), operator_commands (queue).
+Publishes: setpoint (Setpoint), control_state (ControlState).
+Requests to the autopilot (arm, offboard, hold, land) run as background tasks, one per kind at a
+time, so the loop never waits on the radio.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from typing import Any, Protocol
+
+from flightd.bus import Bus
+from flightd.clock import Clock
+from flightd.control.core import ControlCore, Request
+from flightd.log import get_logger
+from flightd.msgs import (
+    ControlState,
+    Odometry,
+    OperatorCommand,
+    OperatorCommandKind,
+    Setpoint,
+    VehicleStatus,
+)
+
+log = get_logger("flightd.control")
+
+STATE_PUBLISH_PERIOD_S = 0.1  # control_state at 10 Hz besides every change
+SHUTDOWN_HOLD_S = 0.3  # hold setpoints streamed before the autopilot is asked to hold
+SHUTDOWN_COMMAND_TIMEOUT_S = 2.0  # the hold-mode request on shutdown
+
+
+class AutopilotLink(Protocol):
+    connected: bool
+
+    def send_setpoint(self, sp: Setpoint) -> None: ...
+
+    def send_servo(self, angle_rad: float) -> None: ...
+
+    async def command(self, msg: Any, *, retries: int = ..., timeout_s: float = ...) -> int: ...
+
+    @property
+    def flavour(self) -> Any: ...
+
+
+class ControlTask:
+    INPUTS = (Odometry, VehicleStatus, OperatorCommand)
+    OUTPUTS = (Setpoint, ControlState)
+
+    def __init__(self, core: ControlCore, link: AutopilotLink, bus: Bus, clock: Clock, *,
+                 setpoint_rate_hz: float, odometry_timeout_s: float, servo_angle_rad: float | None) -> None:
+        self.core = core
+        self.link = link
+        self.clock = clock
+        self.odometry = bus.topic("odometry", Odometry)
+        self.vehicle = bus.topic("vehicle_status", VehicleStatus)
+        self.commands = bus.queue("operator_commands")
+        self.t_setpoint = bus.topic("setpoint", Setpoint)
+        self.t_state = bus.topic("control_state", ControlState)
+        self.setpoint_period_s = 1.0 / setpoint_rate_hz
+        self.odometry_timeout_s = odometry_timeout_s
+        self.servo_angle_rad = servo_angle_rad
+        self._last_sent_t = -math.inf
+        self._last_state_t = -math.inf
+        self._inflight: dict[Request, asyncio.Task[None]] = {}
+        self._servo_sent_for_connection = False
+        self.steps = 0
+        self.sent = 0
+        self._rate_window: tuple[float, int] = (math.nan, 0)
+        self.loop_rate_hz = 0.0
+
+    async def run(self) -> None:
+        sub = self.odometry.subscribe()
+        while True:
+            odom: Odometry | None
+            try:
+                # Wait in autopilot time: a SITL at 20x shortens the wall-clock wait by 20.
+                rate = max(getattr(self.clock, "rate", 1.0), 1e-3)
+                async with asyncio.timeout(self.odometry_timeout_s / rate):
+                    odom = await sub.next()
+            except TimeoutError:
+                odom = None
+            self.step_once(odom)
+
+    def step_once(self, odom: Odometry | None) -> None:
+        t_s = self.clock.now_s()
+        if odom is not None:
+            t_s = max(t_s, odom.t_s)
+        self._measure_rate(t_s)
+        cmd = self.commands.get_nowait()
+        res = self.core.step(t_s, odom, self.vehicle.latest(), self.link.connected, cmd)
+        self.steps += 1
+        if res.changed:
+            log.info("control state", mode=str(res.state.mode), reason=res.state.reason,
+                     step=res.state.step_name or None)
+        if res.note:
+            log.warning("setpoint limited", note=res.note)
+        if res.changed or t_s - self._last_state_t >= STATE_PUBLISH_PERIOD_S:
+            self._last_state_t = t_s
+            st = res.state
+            self.t_state.publish(ControlState(st.t_s, st.mode, st.reason, st.step_index, st.step_name,
+                                              st.hold_p_ned_m, self.loop_rate_hz))
+        if res.setpoint is not None and (res.changed or t_s - self._last_sent_t >= self.setpoint_period_s * 0.999):
+            self._last_sent_t = t_s
+            self.link.send_setpoint(res.setpoint)
+            self.t_setpoint.publish(res.setpoint)
+            self.sent += 1
+        for req in res.requests:
+            self._request(req)
+        self._servo_keepalive()
+
+    def _measure_rate(self, t_s: float) -> None:
+        t0, n = self._rate_window
+        if not math.isfinite(t0):
+            self._rate_window = (t_s, 0)
+            return
+        n += 1
+        if t_s - t0 >= 1.0:
+            self.loop_rate_hz = n / (t_s - t0)
+            self._rate_window = (t_s, 0)
+        else:
+            self._rate_window = (t0, n)
+
+    def _servo_keepalive(self) -> None:
+        if self.servo_angle_rad is None:
+            return
+        if self.link.connected and not self._servo_sent_for_connection:
+            self.link.send_servo(self.servo_angle_rad)
+            self._servo_sent_for_connection = True
+        elif not self.link.connected:
+            self._servo_sent_for_connection = False
+
+    def _request(self, req: Request) -> None:
+        running = self._inflight.get(req)
+        if running is not None and not running.done():
+            return
+        self._inflight[req] = asyncio.create_task(self._do_request(req), name=f"request {req}")
+
+    async def _do_request(self, req: Request) -> None:
+        fl = self.link.flavour
+        msg = {Request.ARM: fl.arm, Request.OFFBOARD: fl.set_offboard, Request.HOLD_MODE: fl.set_hold,
+               Request.LAND_MODE: fl.set_land}[req]()
+        try:
+            await self.link.command(msg, retries=1)
+            log.info("autopilot request accepted", request=str(req))
+        except Exception as e:  # refused or unanswered: the core asks again after request_retry_s
+            log.warning("autopilot request refused", request=str(req), error=str(e))
+
+    async def shutdown_hold(self) -> None:
+        """Hold in place, then ask the autopilot itself to hold: what SIGTERM does before exit."""
+        self.commands.put(OperatorCommand(self.clock.now_s(), OperatorCommandKind.HOLD, source="shutdown"))
+        deadline = self.clock.now_s() + SHUTDOWN_HOLD_S
+        while self.clock.now_s() < deadline:
+            self.step_once(self.odometry.latest())
+            await asyncio.sleep(0.02)
+        if self.link.connected and self.core.mode.value != "idle":
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(SHUTDOWN_COMMAND_TIMEOUT_S):
+                    await self.link.command(self.link.flavour.set_hold(), retries=1)
+                log.info("autopilot asked to hold before exit")
+
+    def status(self) -> dict[str, Any]:
+        return {"mode": str(self.core.mode), "reason": self.core.reason, "steps": self.steps,
+                "setpoints_sent": self.sent, "loop_rate_hz": round(self.loop_rate_hz, 1),
+                "limited": self.core.limited, "rejected_odometry": self.core.rejected_odometry}

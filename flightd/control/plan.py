@@ -1,0 +1,119 @@
+"""A scripted plan (takeoff / hold / move / land) turned into a moving position reference (pure).
+
+The reference slides toward each step's goal at the step's speed, so a 1 m move is a ramp the
+controller can follow rather than a step; a step is done when the reference has arrived and the
+vehicle is within the step's tolerance (or, for hold, when its time is up).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from flightd.msgs import ZERO3, Vec3
+
+
+@dataclass(frozen=True, slots=True)
+class PlanStep:
+    action: str  # takeoff | hold | move | land
+    duration_s: float = 0.0
+    altitude_m: float = 1.5
+    offset_ned_m: Vec3 = ZERO3
+    speed_mps: float = 0.5
+    tolerance_m: float = 0.1
+    timeout_s: float = 60.0
+
+    @property
+    def name(self) -> str:
+        if self.action == "hold":
+            return f"hold {self.duration_s:g}s"
+        if self.action == "move":
+            return "move " + ",".join(f"{c:+g}" for c in self.offset_ned_m)
+        if self.action == "takeoff":
+            return f"takeoff {self.altitude_m:g}m"
+        return self.action
+
+
+@dataclass(frozen=True, slots=True)
+class Reference:
+    p_ned_m: Vec3
+    v_ned_mps: Vec3
+    step_index: int
+    step_name: str
+    finished: bool = False
+    land: bool = False  # the plan asks the autopilot to land
+    failed: str = ""  # a step timed out: why
+
+
+class PlanRunner:
+    def __init__(self, steps: list[PlanStep], start_p_ned_m: Vec3) -> None:
+        self.steps = steps
+        self.index = 0
+        self.ref_p = start_p_ned_m
+        self._goal: Vec3 | None = None
+        self._step_t0: float | None = None
+
+    def restart_from(self, p_ned_m: Vec3) -> None:
+        """Resume the current step from p (after a hold): the reference restarts where the vehicle is."""
+        self.ref_p = p_ned_m
+        self._step_t0 = None
+        self._goal = None
+
+    def shift(self, offset_ned_m: Vec3) -> None:
+        self.ref_p = _add(self.ref_p, offset_ned_m)
+        if self._goal is not None:
+            self._goal = _add(self._goal, offset_ned_m)
+
+    def update(self, t_s: float, p_ned_m: Vec3, dt_s: float) -> Reference:
+        while True:
+            if self.index >= len(self.steps):
+                return Reference(self.ref_p, ZERO3, self.index, "done", finished=True)
+            step = self.steps[self.index]
+            if self._step_t0 is None:
+                self._step_t0 = t_s
+                self._goal = self._goal_of(step)
+            elapsed = t_s - self._step_t0
+            if step.action == "land":
+                return Reference(self.ref_p, ZERO3, self.index, step.name, finished=True, land=True)
+            if step.action == "hold":
+                if elapsed >= step.duration_s:
+                    self._next()
+                    continue
+                return Reference(self.ref_p, ZERO3, self.index, step.name)
+            assert self._goal is not None
+            v = self._advance(self._goal, step.speed_mps, dt_s)
+            arrived = self.ref_p == self._goal and math.dist(p_ned_m, self._goal) <= step.tolerance_m
+            if arrived:
+                self._next()
+                continue
+            if elapsed > step.timeout_s:
+                return Reference(self.ref_p, ZERO3, self.index, step.name,
+                                 failed=f"{step.name} not reached within {step.timeout_s:g}s")
+            return Reference(self.ref_p, v, self.index, step.name)
+
+    def _goal_of(self, step: PlanStep) -> Vec3:
+        if step.action == "takeoff":
+            return (self.ref_p[0], self.ref_p[1], self.ref_p[2] - step.altitude_m)
+        if step.action == "move":
+            return _add(self.ref_p, step.offset_ned_m)
+        return self.ref_p
+
+    def _advance(self, goal: Vec3, speed_mps: float, dt_s: float) -> Vec3:
+        d = (goal[0] - self.ref_p[0], goal[1] - self.ref_p[1], goal[2] - self.ref_p[2])
+        dist = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+        stepd = speed_mps * max(0.0, dt_s)
+        if dist <= stepd or dist == 0.0:
+            self.ref_p = goal
+            return ZERO3
+        u = (d[0] / dist, d[1] / dist, d[2] / dist)
+        self.ref_p = (self.ref_p[0] + u[0] * stepd, self.ref_p[1] + u[1] * stepd, self.ref_p[2] + u[2] * stepd)
+        return (u[0] * speed_mps, u[1] * speed_mps, u[2] * speed_mps)
+
+    def _next(self) -> None:
+        self.index += 1
+        self._step_t0 = None
+        self._goal = None
+
+
+def _add(a: Vec3, b: Vec3) -> Vec3:
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])

@@ -1,0 +1,23 @@
+# SITL profile: the daemon against `flightd sim` (or a PX4 SITL) on this machine.
+# Only overrides of the defaults live here; `flightd params` lists every key with unit and range.
+name: sitl
+autopilot:
+  url: udpin:127.0.0.1:14540      # where flightd sim / PX4 SITL stream the offboard-API link
+  odometry_rate_hz: 200
+  heartbeat_timeout_s: 3.0
+servo:
+  initial_angle_deg: 0.0
+control:
+  setpoint_kind: acceleration
+  setpoint_rate_hz: 50
+  auto_engage: true               # SITL only: arm and enter offboard without an operator
+  plan:                           # the hold-and-move sequence until the mission exists
+    - {action: takeoff, altitude_m: 1.5, speed_mps: 0.6}
+    - {action: hold, duration_s: 3}
+    - {action: move, offset_ned_m: [1.0, 0.0, 0.0], speed_mps: 0.4}
+    - {action: hold, duration_s: 3}
+    - {action: move, offset_ned_m: [0.0, 1.0, 0.0], speed_mps: 0.4}
+    - {action: hold, duration_s: 2}
+    - {action: move, offset_ned_m: [-1.0, -1.0, 0.0], speed_mps: 0.4}
+    - {action: hold, duration_s: 2}
+    - {action: land}
