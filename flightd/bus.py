@@ -78,19 +78,23 @@ class Subscription(Generic[T]):
 
     async def next(self) -> T:
         seq, value = await self.topic.wait_after(self._seen)
-        if seq > self._seen + 1:
-            lost = seq - self._seen - 1
-            self.missed += lost
-            self.topic.stats.dropped += lost
-        self._seen = seq
+        self._advance_to(seq)
         return value
 
     def poll(self) -> T | None:
         """The newest value if one arrived since the last read, else None (never blocks)."""
         if self.topic.seq <= self._seen:
             return None
-        self._seen = self.topic.seq
+        self._advance_to(self.topic.seq)
         return self.topic.latest()
+
+    def _advance_to(self, seq: int) -> None:
+        # Values published between the last read and this one were replaced unseen: count them.
+        if seq > self._seen + 1:
+            lost = seq - self._seen - 1
+            self.missed += lost
+            self.topic.stats.dropped += lost
+        self._seen = seq
 
 
 class BoundedQueue(Generic[T]):

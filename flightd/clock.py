@@ -53,8 +53,13 @@ class ManualClock:
         self._sleepers = still
 
     async def sleep(self, dt_s: float) -> None:
+        if dt_s <= 0.0:
+            # The deadline has already passed: yield once, as asyncio.sleep(0) does, but never wait
+            # for an advance() (a loop behind schedule would otherwise stall until the test moves time).
+            await asyncio.sleep(0)
+            return
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        self._sleepers.append((self._now_s + max(0.0, dt_s), fut))
+        self._sleepers.append((self._now_s + dt_s, fut))
         await fut
 
 

@@ -154,7 +154,7 @@ def _convert(tp: Any, value: Any, meta: Mapping[str, Any], source: str, path: st
         v = tp(value)
         if isinstance(v, float) and not math.isfinite(v):
             raise ConfigError(f"{where} = {value!r} must be finite")
-        _check_range(v, meta, where)
+        _check_range(value, meta, where)  # the value as written, so the message quotes the file
         return v
     if tp is str:
         if not isinstance(value, str):
@@ -189,12 +189,12 @@ def _check_range(v: float, meta: Mapping[str, Any], where: str) -> None:
     lo, hi = meta.get("min"), meta.get("max")
     if (lo is not None and v < lo) or (hi is not None and v > hi):
         unit = f" ({meta['unit']})" if meta.get("unit") else ""
-        raise ConfigError(f"{where} = {v!r} is outside [{_fmt(lo)}, {_fmt(hi)}]{unit}")
+        raise ConfigError(f"{where} = {v!r} is outside [{_fmt(lo, '-inf')}, {_fmt(hi, 'inf')}]{unit}")
 
 
-def _fmt(x: float | None) -> str:
+def _fmt(x: float | None, unbounded: str) -> str:
     if x is None:
-        return "-inf"
+        return unbounded
     return f"{x:g}"
 
 

@@ -99,8 +99,7 @@ class ControlCore:
 
     def _fresh(self, t_s: float, odom: Odometry | None) -> Odometry | None:
         if odom is not None:
-            if not (is_finite_vec(odom.p_ned_m) and is_finite_vec(odom.v_ned_mps) and is_finite_vec(odom.q_wxyz)
-                    and math.isfinite(odom.t_s)):
+            if not _plausible(odom):
                 self.rejected_odometry += 1
                 odom = None
             else:
@@ -250,3 +249,19 @@ class ControlCore:
 
 def _is_offboard_mode(v: VehicleStatus) -> bool:
     return v.mode in ("OFFBOARD", "GUIDED")
+
+
+MAX_PLAUSIBLE_POSITION_M = 1e5  # farther than this from the origin is a broken estimate
+MAX_PLAUSIBLE_SPEED_MPS = 1e3
+
+
+def _plausible(o: Odometry) -> bool:
+    if not (is_finite_vec(o.p_ned_m) and is_finite_vec(o.v_ned_mps) and is_finite_vec(o.q_wxyz)
+            and is_finite_vec(o.w_frd_radps) and math.isfinite(o.t_s)):
+        return False
+    if max(abs(c) for c in o.p_ned_m) > MAX_PLAUSIBLE_POSITION_M:
+        return False
+    if max(abs(c) for c in o.v_ned_mps) > MAX_PLAUSIBLE_SPEED_MPS:
+        return False
+    n = math.sqrt(sum(c * c for c in o.q_wxyz))
+    return abs(n - 1.0) < 0.1

@@ -47,10 +47,10 @@ def limit_tilt(q: Quat, max_tilt_rad: float) -> Quat:
     if tilt <= max_tilt_rad:
         return q
     # Rotate back about the horizontal axis (z_world x z_body) by the excess angle.
-    ax = (-zb[1], zb[0], 0.0)  # z_body x z_world, un-normalised
+    ax = (zb[1], -zb[0], 0.0)  # z_body x z_world, un-normalised: rotating about it tilts back
     n = math.hypot(ax[0], ax[1])
-    if n < 1e-9:
-        return q
+    if n < 1e-9:  # upside down: every horizontal axis is as good; take world x
+        ax, n = (1.0, 0.0, 0.0), 1.0
     excess = tilt - max_tilt_rad
     s = math.sin(0.5 * excess) / n
     r = (math.cos(0.5 * excess), ax[0] * s, ax[1] * s, 0.0)
@@ -75,9 +75,9 @@ def enforce(sp: Setpoint, limits: Limits, fallback_p_ned_m: Vec3 = ZERO3) -> tup
         if not _finite(p):
             p = ZERO3
         yaw = sp.yaw_rad if math.isfinite(sp.yaw_rad) else 0.0
-        safe = Setpoint(sp.t_s if math.isfinite(sp.t_s) else 0.0, SetpointKind.VELOCITY, ZERO3, ZERO3, p, yaw,
-                        None, "non-finite setpoint replaced by hold")
-        return safe, "non-finite setpoint replaced by zero-velocity hold"
+        sp = Setpoint(sp.t_s if math.isfinite(sp.t_s) else 0.0, SetpointKind.VELOCITY, ZERO3, ZERO3, p, yaw,
+                      None, "non-finite setpoint replaced by hold")
+        notes.append("non-finite setpoint replaced by zero-velocity hold")
     a = clamp_norm(sp.a_ned_mps2, limits.max_accel_mps2)
     v = clamp_norm(sp.v_ned_mps, limits.max_velocity_mps)
     if a != sp.a_ned_mps2:

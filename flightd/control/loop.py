@@ -72,6 +72,7 @@ class ControlTask:
         self.sent = 0
         self._rate_window: tuple[float, int] = (math.nan, 0)
         self.loop_rate_hz = 0.0
+        self._last_step_index = -1
 
     async def run(self) -> None:
         sub = self.odometry.subscribe()
@@ -95,10 +96,14 @@ class ControlTask:
         res = self.core.step(t_s, odom, self.vehicle.latest(), self.link.connected, cmd)
         self.steps += 1
         if res.changed:
-            log.info("control state", mode=str(res.state.mode), reason=res.state.reason,
+            log.info("control state", mode=str(res.state.mode), reason=res.state.reason, t_s=round(t_s, 4),
                      step=res.state.step_name or None)
         if res.note:
             log.warning("setpoint limited", note=res.note)
+        if res.state.step_index != self._last_step_index and self.core.runner is not None:
+            self._last_step_index = res.state.step_index
+            log.info("plan step", index=res.state.step_index, name=res.state.step_name or "done",
+                     t_s=round(t_s, 4), ref_p_ned_m=[round(c, 4) for c in self.core.runner.ref_p])
         if res.changed or t_s - self._last_state_t >= STATE_PUBLISH_PERIOD_S:
             self._last_state_t = t_s
             st = res.state

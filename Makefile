@@ -1,0 +1,31 @@
+# Two commands from a fresh clone (see README):
+#   make demo   - creates .venv, installs flightd, flies the simulated mission end to end
+#   make test   - creates .venv, installs flightd with its dev extras, runs lint + the whole suite
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+.PHONY: demo test lint bench clean
+
+$(BIN)/.installed: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+demo: $(BIN)/.installed
+	mkdir -p out
+	$(BIN)/flightd demo --plot out/demo.png
+
+lint: $(BIN)/.installed
+	$(BIN)/ruff check flightd tests tools
+
+test: lint
+	$(BIN)/pytest -q -p no:cacheprovider
+
+bench: $(BIN)/.installed
+	$(BIN)/python tools/bench_loop.py
+	$(BIN)/python tools/bench_link.py
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache

@@ -1,0 +1,54 @@
+"""Plan runner: the reference ramps toward each goal and steps finish in order."""
+
+from __future__ import annotations
+
+import math
+
+from flightd.control.plan import PlanRunner, PlanStep
+
+
+def run_until(runner: PlanRunner, t_end: float, dt: float = 0.005, follow: bool = True):
+    t, p = 0.0, runner.ref_p
+    refs = []
+    while t < t_end:
+        ref = runner.update(t, p, dt)
+        refs.append((t, ref))
+        if follow:
+            p = ref.p_ned_m  # a perfect vehicle
+        if ref.finished or ref.failed:
+            break
+        t += dt
+    return refs
+
+
+def test_takeoff_hold_move_land_sequence():
+    # Given a plan from the ground
+    steps = [PlanStep("takeoff", altitude_m=1.5, speed_mps=0.5), PlanStep("hold", duration_s=2.0),
+             PlanStep("move", offset_ned_m=(1.0, 0.0, 0.0), speed_mps=0.5), PlanStep("land")]
+    runner = PlanRunner(steps, (0.0, 0.0, 0.0))
+    # When a perfect vehicle follows it
+    refs = run_until(runner, 30.0)
+    t_end, last = refs[-1]
+    # Then it ends asking to land, at 1 m north and 1.5 m up
+    assert last.land and last.finished
+    assert math.dist(last.p_ned_m, (1.0, 0.0, -1.5)) < 1e-9
+    # and took about 3 s climb + 2 s hold + 2 s move
+    assert 6.9 < t_end < 7.3
+    # and the reference never moved faster than the step speed
+    for (ta, ra), (tb, rb) in zip(refs, refs[1:], strict=False):
+        assert math.dist(ra.p_ned_m, rb.p_ned_m) <= 0.5 * (tb - ta) + 1e-9
+
+
+def test_step_times_out_when_vehicle_does_not_follow():
+    runner = PlanRunner([PlanStep("move", offset_ned_m=(5.0, 0.0, 0.0), speed_mps=1.0, timeout_s=8.0)],
+                        (0.0, 0.0, 0.0))
+    refs = run_until(runner, 20.0, follow=False)
+    assert refs[-1][1].failed and "not reached" in refs[-1][1].failed
+
+
+def test_shift_moves_reference_and_goal():
+    runner = PlanRunner([PlanStep("move", offset_ned_m=(1.0, 0.0, 0.0))], (0.0, 0.0, 0.0))
+    runner.update(0.0, (0.0, 0.0, 0.0), 0.0)
+    runner.shift((0.0, 2.0, 0.0))
+    refs = run_until(runner, 10.0)
+    assert math.dist(refs[-1][1].p_ned_m, (1.0, 2.0, 0.0)) < 1e-9
