@@ -34,33 +34,63 @@ def link_config(profile: Profile) -> LinkConfig:
     signing = None
     if ap.signing.key_file:
         signing = SigningConfig(
-            key=load_key(ap.signing.key_file), link_id=ap.signing.link_id,
-            sign_outgoing=ap.signing.sign_outgoing, unsigned=UnsignedPolicy(ap.signing.unsigned))
+            key=load_key(ap.signing.key_file),
+            link_id=ap.signing.link_id,
+            sign_outgoing=ap.signing.sign_outgoing,
+            unsigned=UnsignedPolicy(ap.signing.unsigned),
+        )
     s = profile.servo
     servo = ServoMapping(
-        servo_instance=s.servo_instance, actuator_index=s.actuator_index, method=s.method,
-        angle_min_rad=math.radians(s.angle_min_deg), angle_max_rad=math.radians(s.angle_max_deg),
-        pwm_min_us=s.pwm_min_us, pwm_max_us=s.pwm_max_us)
+        servo_instance=s.servo_instance,
+        actuator_index=s.actuator_index,
+        method=s.method,
+        angle_min_rad=math.radians(s.angle_min_deg),
+        angle_max_rad=math.radians(s.angle_max_deg),
+        pwm_min_us=s.pwm_min_us,
+        pwm_max_us=s.pwm_max_us,
+    )
     return LinkConfig(
-        url=ap.url, system_id=ap.system_id, component_id=ap.component_id, target_system=ap.target_system,
-        heartbeat_timeout_s=ap.heartbeat_timeout_s, odometry_rate_hz=ap.odometry_rate_hz,
-        attitude_rate_hz=ap.attitude_rate_hz, imu_rate_hz=ap.imu_rate_hz, signing=signing, servo=servo)
+        url=ap.url,
+        system_id=ap.system_id,
+        component_id=ap.component_id,
+        target_system=ap.target_system,
+        heartbeat_timeout_s=ap.heartbeat_timeout_s,
+        odometry_rate_hz=ap.odometry_rate_hz,
+        attitude_rate_hz=ap.attitude_rate_hz,
+        imu_rate_hz=ap.imu_rate_hz,
+        signing=signing,
+        servo=servo,
+    )
 
 
 def core_config(profile: Profile) -> CoreConfig:
     c = profile.control
     return CoreConfig(
-        setpoint_kind=SetpointKind(c.setpoint_kind), kp_pos=c.gains.kp_pos, kd_vel=c.gains.kd_vel,
+        setpoint_kind=SetpointKind(c.setpoint_kind),
+        kp_pos=c.gains.kp_pos,
+        kd_vel=c.gains.kd_vel,
         kp_vel_mode=c.gains.kp_vel_mode,
-        limits=Limits(c.limits.max_accel_mps2, c.limits.max_velocity_mps, math.radians(c.limits.max_tilt_deg),
-                      c.limits.max_altitude_m),
-        odometry_timeout_s=c.odometry_timeout_s, offboard_entry_s=c.offboard_entry_s,
-        request_retry_s=c.request_retry_s, auto_engage=c.auto_engage, max_offset_m=c.limits.max_offset_m)
+        limits=Limits(
+            c.limits.max_accel_mps2,
+            c.limits.max_velocity_mps,
+            math.radians(c.limits.max_tilt_deg),
+            c.limits.max_altitude_m,
+        ),
+        odometry_timeout_s=c.odometry_timeout_s,
+        offboard_entry_s=c.offboard_entry_s,
+        request_retry_s=c.request_retry_s,
+        auto_engage=c.auto_engage,
+        max_offset_m=c.limits.max_offset_m,
+    )
 
 
 def plan_steps(profile: Profile) -> list[PlanStep]:
-    return [PlanStep(s.action, s.duration_s, s.altitude_m, s.offset_ned_m, s.speed_mps, s.tolerance_m, s.timeout_s)
-            for s in profile.control.plan]
+    return [
+        PlanStep(
+            s.action, s.duration_s, s.altitude_m, s.offset_ned_m, s.speed_mps, s.tolerance_m, s.timeout_s
+        )
+        for s in profile.control.plan
+    ]
 
 
 @dataclass
@@ -80,8 +110,11 @@ class App:
                 try:
                     await self.link.wait_heartbeat(self.profile.autopilot.connect_timeout_s)
                 except TimeoutError:
-                    log.error("no autopilot heartbeat", url=self.profile.autopilot.url,
-                              timeout_s=self.profile.autopilot.connect_timeout_s)
+                    log.error(
+                        "no autopilot heartbeat",
+                        url=self.profile.autopilot.url,
+                        timeout_s=self.profile.autopilot.connect_timeout_s,
+                    )
                     control.cancel()
                     stopper.cancel()
                     raise
@@ -101,6 +134,13 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
     link = MavlinkConnection(link_config(profile), bus, clock)
     core = ControlCore(core_config(profile), plan_steps(profile))
     servo = math.radians(profile.servo.initial_angle_deg) if profile.servo.enabled else None
-    control = ControlTask(core, link, bus, clock, setpoint_rate_hz=profile.control.setpoint_rate_hz,
-                          odometry_timeout_s=profile.control.odometry_timeout_s, servo_angle_rad=servo)
+    control = ControlTask(
+        core,
+        link,
+        bus,
+        clock,
+        setpoint_rate_hz=profile.control.setpoint_rate_hz,
+        odometry_timeout_s=profile.control.odometry_timeout_s,
+        servo_angle_rad=servo,
+    )
     return App(profile, bus, clock, link, control)

@@ -58,9 +58,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop.set)
         # SIGUSR1 engages (resume after a hold), SIGUSR2 holds: operator control without a console.
-        for sig, kind in ((signal.SIGUSR1, OperatorCommandKind.ENGAGE), (signal.SIGUSR2, OperatorCommandKind.HOLD)):
-            loop.add_signal_handler(sig, lambda k=kind: app.bus.queue("operator_commands").put(
-                OperatorCommand(app.clock.now_s(), k, source="signal")))
+        for sig, kind in (
+            (signal.SIGUSR1, OperatorCommandKind.ENGAGE),
+            (signal.SIGUSR2, OperatorCommandKind.HOLD),
+        ):
+            loop.add_signal_handler(
+                sig,
+                lambda k=kind: app.bus.queue("operator_commands").put(
+                    OperatorCommand(app.clock.now_s(), k, source="signal")
+                ),
+            )
         try:
             await app.run(shutdown_trigger=stop.wait)
         except TimeoutError:

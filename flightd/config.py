@@ -8,7 +8,7 @@ Constraints between parameters live in `Profile.validate()`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -60,18 +60,26 @@ class ServoSection:
 
 @dataclass(frozen=True)
 class LimitsSection:
-    max_accel_mps2: float = param(3.0, "m/s^2", 0.1, 20.0, "clamp of the commanded acceleration norm", tunable=True)
-    max_velocity_mps: float = param(1.0, "m/s", 0.05, 15.0, "clamp of commanded and reference speed", tunable=True)
+    max_accel_mps2: float = param(
+        3.0, "m/s^2", 0.1, 20.0, "clamp of the commanded acceleration norm", tunable=True
+    )
+    max_velocity_mps: float = param(
+        1.0, "m/s", 0.05, 15.0, "clamp of commanded and reference speed", tunable=True
+    )
     max_tilt_deg: float = param(30.0, "deg", 0.0, 90.0, "attitude command tilt limit", tunable=True)
     max_altitude_m: float = param(20.0, "m", 0.5, 500.0, "position references above this are refused")
-    max_offset_m: float = param(10.0, "m", 0.1, 1000.0, "scripted moves farther than this from home are refused")
+    max_offset_m: float = param(
+        10.0, "m", 0.1, 1000.0, "scripted moves farther than this from home are refused"
+    )
 
 
 @dataclass(frozen=True)
 class GainsSection:
     kp_pos: float = param(2.0, "1/s^2", 0.0, 50.0, "position error -> acceleration", tunable=True)
     kd_vel: float = param(2.5, "1/s", 0.0, 50.0, "velocity error -> acceleration (damping)", tunable=True)
-    kp_vel_mode: float = param(1.0, "1/s", 0.0, 20.0, "position error -> velocity in velocity mode", tunable=True)
+    kp_vel_mode: float = param(
+        1.0, "1/s", 0.0, 20.0, "position error -> velocity in velocity mode", tunable=True
+    )
 
 
 @dataclass(frozen=True)
@@ -97,7 +105,7 @@ class ControlSection:
     auto_engage: bool = param(False, doc="arm, enter offboard and start the plan without an operator")
     gains: GainsSection = section(GainsSection)
     limits: LimitsSection = section(LimitsSection)
-    plan: list[StepSection] = field(default_factory=list)
+    plan: list[StepSection] = param([], doc="scripted steps (takeoff / hold / move / land) run once engaged")
 
     def validate(self) -> None:
         for i, step in enumerate(self.plan):

@@ -39,6 +39,7 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
     result: dict[str, Any] = {"seed": seed, "speed": speed}
     reason = ""
     try:
+
         def say(msg: str) -> None:
             if not quiet:
                 print(f"[{time.monotonic() - t0:6.1f}s] {msg}", flush=True)
@@ -52,9 +53,17 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
                     continue
                 seen.add(i)
                 ev = e.get("event")
-                if ev in ("control state", "plan step", "autopilot connected", "autopilot request accepted",
-                          "autopilot link lost", "odometry streaming"):
-                    detail = {k: v for k, v in e.items() if k not in ("event", "timestamp", "level", "component")}
+                if ev in (
+                    "control state",
+                    "plan step",
+                    "autopilot connected",
+                    "autopilot request accepted",
+                    "autopilot link lost",
+                    "odometry streaming",
+                ):
+                    detail = {
+                        k: v for k, v in e.items() if k not in ("event", "timestamp", "level", "component")
+                    }
                     say(f"daemon: {ev} {detail}")
             done = daemon.find("control state")
             if any(d.get("mode") == "done" for d in done) and not gcs.armed and gcs.heartbeats > 0:
@@ -104,9 +113,16 @@ def evaluate(truth: list[dict[str, Any]], steps: list[dict[str, Any]]) -> dict[s
         ref = s["ref_p_ned_m"]
         errs = [math.dist(r["p_ned_m"], ref) for r in truth if t_start <= r["t_s"] <= t_end]
         if errs:
-            holds.append({"step": s["name"], "index": s["index"], "ref_p_ned_m": ref,
-                          "mean_error_m": round(statistics.fmean(errs), 4), "max_error_m": round(max(errs), 4),
-                          "samples": len(errs)})
+            holds.append(
+                {
+                    "step": s["name"],
+                    "index": s["index"],
+                    "ref_p_ned_m": ref,
+                    "mean_error_m": round(statistics.fmean(errs), 4),
+                    "max_error_m": round(max(errs), 4),
+                    "samples": len(errs),
+                }
+            )
     out: dict[str, Any] = {"holds": holds}
     if holds:
         out["max_hold_error_m"] = max(h["max_error_m"] for h in holds)
@@ -131,7 +147,9 @@ def plot(results: list[dict[str, Any]], truth_paths: list[str], path: str) -> No
         if not rows:
             continue
         t = [r["t_s"] for r in rows]
-        ax[0].plot([r["p_ned_m"][1] for r in rows], [r["p_ned_m"][0] for r in rows], label=f"seed {res['seed']}")
+        ax[0].plot(
+            [r["p_ned_m"][1] for r in rows], [r["p_ned_m"][0] for r in rows], label=f"seed {res['seed']}"
+        )
         for k, lab in ((0, "north"), (1, "east"), (2, "down")):
             ax[1].plot(t, [r["p_ned_m"][k] for r in rows], label=lab)
         for h in res.get("holds", []):
@@ -148,8 +166,9 @@ def plot(results: list[dict[str, Any]], truth_paths: list[str], path: str) -> No
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="flightd demo", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="flightd demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--scenario", help="simulator scenario YAML (default: the simulator's built-in)")
     ap.add_argument("--profile", default="profiles/sitl.yaml")
     ap.add_argument("--seed", type=int, default=1)
@@ -176,12 +195,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def print_summary(res: dict[str, Any]) -> None:
     print()
-    print(f"run seed={res['seed']}  success={res['success']}  wall={res['wall_s']}s"
-          + (f"  reason: {res['reason']}" if res.get("reason") else ""))
+    print(
+        f"run seed={res['seed']}  success={res['success']}  wall={res['wall_s']}s"
+        + (f"  reason: {res['reason']}" if res.get("reason") else "")
+    )
     print(f"  {'hold step':<12} {'hold point NED [m]':<26} {'mean err [m]':>12} {'max err [m]':>12}")
     for h in res.get("holds", []):
         ref = ", ".join(f"{c:+.2f}" for c in h["ref_p_ned_m"])
         print(f"  {h['step']:<12} {ref:<26} {h['mean_error_m']:>12.3f} {h['max_error_m']:>12.3f}")
-    print(f"  final position {res.get('final_p_ned_m')}  landed & disarmed: {res.get('landed_disarmed')}"
-          f"  flight time {res.get('flight_time_s')} s")
+    print(
+        f"  final position {res.get('final_p_ned_m')}  landed & disarmed: {res.get('landed_disarmed')}"
+        f"  flight time {res.get('flight_time_s')} s"
+    )
     sys.stdout.flush()

@@ -68,7 +68,9 @@ class Proc:
                 break
             await asyncio.sleep(0.05)
         tail = "\n".join(self.lines[-30:])
-        raise TimeoutError(f"{self.name}: no {event!r} {match or ''} within {timeout_s}s; last output:\n{tail}")
+        raise TimeoutError(
+            f"{self.name}: no {event!r} {match or ''} within {timeout_s}s; last output:\n{tail}"
+        )
 
     async def stop(self, sig: int = signal.SIGTERM) -> int:
         if self.proc.returncode is None:
@@ -91,9 +93,16 @@ class Proc:
 async def spawn(name: str, args: Sequence[str], env: dict[str, str] | None = None) -> Proc:
     full_env = {**os.environ, "FLIGHTD_LOG_JSON": "1", "PYTHONUNBUFFERED": "1", **(env or {})}
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "flightd", *args,
-        stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE,
-        env=full_env, cwd=str(REPO_ROOT))
+        sys.executable,
+        "-m",
+        "flightd",
+        *args,
+        stdin=asyncio.subprocess.DEVNULL,
+        stdout=asyncio.subprocess.DEVNULL,
+        stderr=asyncio.subprocess.PIPE,
+        env=full_env,
+        cwd=str(REPO_ROOT),
+    )
     p = Proc(name, proc)
     p._reader = asyncio.create_task(p._read(), name=f"{name} log reader")
     return p
@@ -109,11 +118,32 @@ class SitlPorts:
         return SitlPorts(free_udp_port(), free_udp_port())
 
 
-async def start_sim(ports: SitlPorts, *, scenario: str | None = None, speed: float = 1.0, seed: int = 1,
-                    truth_log: str | None = None, extra: Sequence[str] = ()) -> Proc:
-    args = ["sim", "--speed", str(speed), "--seed", str(seed), "--host", LOOPBACK,
-            "--offboard-port", str(ports.offboard), "--offboard-bind-port", "0",
-            "--gcs-port", str(ports.gcs), "--gcs-bind-port", "0"]
+async def start_sim(
+    ports: SitlPorts,
+    *,
+    scenario: str | None = None,
+    speed: float = 1.0,
+    seed: int = 1,
+    truth_log: str | None = None,
+    extra: Sequence[str] = (),
+) -> Proc:
+    args = [
+        "sim",
+        "--speed",
+        str(speed),
+        "--seed",
+        str(seed),
+        "--host",
+        LOOPBACK,
+        "--offboard-port",
+        str(ports.offboard),
+        "--offboard-bind-port",
+        "0",
+        "--gcs-port",
+        str(ports.gcs),
+        "--gcs-bind-port",
+        "0",
+    ]
     if scenario:
         args += ["--scenario", scenario]
     if truth_log:
@@ -123,8 +153,9 @@ async def start_sim(ports: SitlPorts, *, scenario: str | None = None, speed: flo
     return p
 
 
-async def start_daemon(ports: SitlPorts, *, profile: str = "profiles/sitl.yaml",
-                       overrides: Sequence[str] = ()) -> Proc:
+async def start_daemon(
+    ports: SitlPorts, *, profile: str = "profiles/sitl.yaml", overrides: Sequence[str] = ()
+) -> Proc:
     args = ["run", "--profile", profile, "--set", f"autopilot.url=udpin:{LOOPBACK}:{ports.offboard}"]
     for o in overrides:
         args += ["--set", o]
@@ -182,7 +213,9 @@ class GcsObserver:
                 txt = m.text.decode(errors="replace") if isinstance(m.text, bytes) else str(m.text)
                 self.statustext.append(txt)
             elif t == "SERVO_OUTPUT_RAW":
-                self.servo_pwm = {i: getattr(m, f"servo{i}_raw") for i in range(1, 17) if hasattr(m, f"servo{i}_raw")}
+                self.servo_pwm = {
+                    i: getattr(m, f"servo{i}_raw") for i in range(1, 17) if hasattr(m, f"servo{i}_raw")
+                }
 
     async def wait(self, predicate: Any, timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s
@@ -190,8 +223,10 @@ class GcsObserver:
             if predicate(self):
                 return
             await asyncio.sleep(0.05)
-        raise TimeoutError(f"GCS observer: {what} not seen within {timeout_s}s (mode={self.mode}, "
-                           f"armed={self.armed}, p={self.p_ned_m})")
+        raise TimeoutError(
+            f"GCS observer: {what} not seen within {timeout_s}s (mode={self.mode}, "
+            f"armed={self.armed}, p={self.p_ned_m})"
+        )
 
 
 def read_truth(path: str | Path) -> list[dict[str, Any]]:

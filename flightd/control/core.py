@@ -119,8 +119,11 @@ class ControlCore:
         e_p = (p_ref[0] - odom.p_ned_m[0], p_ref[1] - odom.p_ned_m[1], p_ref[2] - odom.p_ned_m[2])
         q = quat_from_yaw(yaw)
         if c.setpoint_kind is SetpointKind.VELOCITY:
-            v = (v_ref[0] + c.kp_vel_mode * e_p[0], v_ref[1] + c.kp_vel_mode * e_p[1],
-                 v_ref[2] + c.kp_vel_mode * e_p[2])
+            v = (
+                v_ref[0] + c.kp_vel_mode * e_p[0],
+                v_ref[1] + c.kp_vel_mode * e_p[1],
+                v_ref[2] + c.kp_vel_mode * e_p[2],
+            )
             return Setpoint(t_s, SetpointKind.VELOCITY, ZERO3, v, p_ref, yaw, q, why)
         e_v = (v_ref[0] - odom.v_ned_mps[0], v_ref[1] - odom.v_ned_mps[1], v_ref[2] - odom.v_ned_mps[2])
         a = tuple(c.kp_pos * e_p[i] + c.kd_vel * e_v[i] for i in range(3))
@@ -133,8 +136,14 @@ class ControlCore:
 
     # --- the step ---------------------------------------------------------------------------------
 
-    def step(self, t_s: float, odom: Odometry | None, vehicle: VehicleStatus | None, link_ok: bool,
-             command: OperatorCommand | None = None) -> StepResult:
+    def step(
+        self,
+        t_s: float,
+        odom: Odometry | None,
+        vehicle: VehicleStatus | None,
+        link_ok: bool,
+        command: OperatorCommand | None = None,
+    ) -> StepResult:
         dt = 0.0 if self._last_t is None else max(0.0, min(0.1, t_s - self._last_t))
         self._last_t = t_s
         fresh = self._fresh(t_s, odom)
@@ -169,8 +178,11 @@ class ControlCore:
             else:
                 if not armed and self._due(Request.ARM, t_s):
                     requests.append(Request.ARM)
-                if t_s - self._entering_since >= self.cfg.offboard_entry_s and not offboard \
-                        and self._due(Request.OFFBOARD, t_s):
+                if (
+                    t_s - self._entering_since >= self.cfg.offboard_entry_s
+                    and not offboard
+                    and self._due(Request.OFFBOARD, t_s)
+                ):
                     requests.append(Request.OFFBOARD)
 
         sp: Setpoint | None = None
@@ -188,8 +200,12 @@ class ControlCore:
                 changed |= self._set(ControlMode.DONE, "plan finished, holding")
             else:
                 sp = self._pd(t_s, fresh, ref.p_ned_m, ref.v_ned_mps, self.hold_yaw, ref.step_name)
-        if sp is None and self.mode in (ControlMode.ENTERING, ControlMode.ACTIVE, ControlMode.DONE,
-                                        ControlMode.HOLD):
+        if sp is None and self.mode in (
+            ControlMode.ENTERING,
+            ControlMode.ACTIVE,
+            ControlMode.DONE,
+            ControlMode.HOLD,
+        ):
             if fresh is not None:
                 sp = self._pd(t_s, fresh, self.hold_p, ZERO3, self.hold_yaw, self.mode.value)
             else:
@@ -202,7 +218,9 @@ class ControlCore:
                 self.limited += 1
         runner = self.runner
         state = ControlState(
-            t_s=t_s, mode=self.mode, reason=self.reason,
+            t_s=t_s,
+            mode=self.mode,
+            reason=self.reason,
             step_index=runner.index if runner else -1,
             step_name=runner.steps[runner.index].name if runner and runner.index < len(runner.steps) else "",
             hold_p_ned_m=self.hold_p,
@@ -256,8 +274,13 @@ MAX_PLAUSIBLE_SPEED_MPS = 1e3
 
 
 def _plausible(o: Odometry) -> bool:
-    if not (is_finite_vec(o.p_ned_m) and is_finite_vec(o.v_ned_mps) and is_finite_vec(o.q_wxyz)
-            and is_finite_vec(o.w_frd_radps) and math.isfinite(o.t_s)):
+    if not (
+        is_finite_vec(o.p_ned_m)
+        and is_finite_vec(o.v_ned_mps)
+        and is_finite_vec(o.q_wxyz)
+        and is_finite_vec(o.w_frd_radps)
+        and math.isfinite(o.t_s)
+    ):
         return False
     if max(abs(c) for c in o.p_ned_m) > MAX_PLAUSIBLE_POSITION_M:
         return False

@@ -75,8 +75,16 @@ def enforce(sp: Setpoint, limits: Limits, fallback_p_ned_m: Vec3 = ZERO3) -> tup
         if not _finite(p):
             p = ZERO3
         yaw = sp.yaw_rad if math.isfinite(sp.yaw_rad) else 0.0
-        sp = Setpoint(sp.t_s if math.isfinite(sp.t_s) else 0.0, SetpointKind.VELOCITY, ZERO3, ZERO3, p, yaw,
-                      None, "non-finite setpoint replaced by hold")
+        sp = Setpoint(
+            sp.t_s if math.isfinite(sp.t_s) else 0.0,
+            SetpointKind.VELOCITY,
+            ZERO3,
+            ZERO3,
+            p,
+            yaw,
+            None,
+            "non-finite setpoint replaced by hold",
+        )
         notes.append("non-finite setpoint replaced by zero-velocity hold")
     a = clamp_norm(sp.a_ned_mps2, limits.max_accel_mps2)
     v = clamp_norm(sp.v_ned_mps, limits.max_velocity_mps)

@@ -51,8 +51,17 @@ class ControlTask:
     INPUTS = (Odometry, VehicleStatus, OperatorCommand)
     OUTPUTS = (Setpoint, ControlState)
 
-    def __init__(self, core: ControlCore, link: AutopilotLink, bus: Bus, clock: Clock, *,
-                 setpoint_rate_hz: float, odometry_timeout_s: float, servo_angle_rad: float | None) -> None:
+    def __init__(
+        self,
+        core: ControlCore,
+        link: AutopilotLink,
+        bus: Bus,
+        clock: Clock,
+        *,
+        setpoint_rate_hz: float,
+        odometry_timeout_s: float,
+        servo_angle_rad: float | None,
+    ) -> None:
         self.core = core
         self.link = link
         self.clock = clock
@@ -96,20 +105,41 @@ class ControlTask:
         res = self.core.step(t_s, odom, self.vehicle.latest(), self.link.connected, cmd)
         self.steps += 1
         if res.changed:
-            log.info("control state", mode=str(res.state.mode), reason=res.state.reason, t_s=round(t_s, 4),
-                     step=res.state.step_name or None)
+            log.info(
+                "control state",
+                mode=str(res.state.mode),
+                reason=res.state.reason,
+                t_s=round(t_s, 4),
+                step=res.state.step_name or None,
+            )
         if res.note:
             log.warning("setpoint limited", note=res.note)
         if res.state.step_index != self._last_step_index and self.core.runner is not None:
             self._last_step_index = res.state.step_index
-            log.info("plan step", index=res.state.step_index, name=res.state.step_name or "done",
-                     t_s=round(t_s, 4), ref_p_ned_m=[round(c, 4) for c in self.core.runner.ref_p])
+            log.info(
+                "plan step",
+                index=res.state.step_index,
+                name=res.state.step_name or "done",
+                t_s=round(t_s, 4),
+                ref_p_ned_m=[round(c, 4) for c in self.core.runner.ref_p],
+            )
         if res.changed or t_s - self._last_state_t >= STATE_PUBLISH_PERIOD_S:
             self._last_state_t = t_s
             st = res.state
-            self.t_state.publish(ControlState(st.t_s, st.mode, st.reason, st.step_index, st.step_name,
-                                              st.hold_p_ned_m, self.loop_rate_hz))
-        if res.setpoint is not None and (res.changed or t_s - self._last_sent_t >= self.setpoint_period_s * 0.999):
+            self.t_state.publish(
+                ControlState(
+                    st.t_s,
+                    st.mode,
+                    st.reason,
+                    st.step_index,
+                    st.step_name,
+                    st.hold_p_ned_m,
+                    self.loop_rate_hz,
+                )
+            )
+        if res.setpoint is not None and (
+            res.changed or t_s - self._last_sent_t >= self.setpoint_period_s * 0.999
+        ):
             self._last_sent_t = t_s
             self.link.send_setpoint(res.setpoint)
             self.t_setpoint.publish(res.setpoint)
@@ -147,8 +177,12 @@ class ControlTask:
 
     async def _do_request(self, req: Request) -> None:
         fl = self.link.flavour
-        msg = {Request.ARM: fl.arm, Request.OFFBOARD: fl.set_offboard, Request.HOLD_MODE: fl.set_hold,
-               Request.LAND_MODE: fl.set_land}[req]()
+        msg = {
+            Request.ARM: fl.arm,
+            Request.OFFBOARD: fl.set_offboard,
+            Request.HOLD_MODE: fl.set_hold,
+            Request.LAND_MODE: fl.set_land,
+        }[req]()
         try:
             await self.link.command(msg, retries=1)
             log.info("autopilot request accepted", request=str(req))
@@ -169,6 +203,12 @@ class ControlTask:
                 log.info("autopilot asked to hold before exit")
 
     def status(self) -> dict[str, Any]:
-        return {"mode": str(self.core.mode), "reason": self.core.reason, "steps": self.steps,
-                "setpoints_sent": self.sent, "loop_rate_hz": round(self.loop_rate_hz, 1),
-                "limited": self.core.limited, "rejected_odometry": self.core.rejected_odometry}
+        return {
+            "mode": str(self.core.mode),
+            "reason": self.core.reason,
+            "steps": self.steps,
+            "setpoints_sent": self.sent,
+            "loop_rate_hz": round(self.loop_rate_hz, 1),
+            "limited": self.core.limited,
+            "rejected_odometry": self.core.rejected_odometry,
+        }

@@ -87,8 +87,13 @@ class PlanRunner:
                 self._next()
                 continue
             if elapsed > step.timeout_s:
-                return Reference(self.ref_p, ZERO3, self.index, step.name,
-                                 failed=f"{step.name} not reached within {step.timeout_s:g}s")
+                return Reference(
+                    self.ref_p,
+                    ZERO3,
+                    self.index,
+                    step.name,
+                    failed=f"{step.name} not reached within {step.timeout_s:g}s",
+                )
             return Reference(self.ref_p, v, self.index, step.name)
 
     def _goal_of(self, step: PlanStep) -> Vec3:
@@ -106,7 +111,11 @@ class PlanRunner:
             self.ref_p = goal
             return ZERO3
         u = (d[0] / dist, d[1] / dist, d[2] / dist)
-        self.ref_p = (self.ref_p[0] + u[0] * stepd, self.ref_p[1] + u[1] * stepd, self.ref_p[2] + u[2] * stepd)
+        self.ref_p = (
+            self.ref_p[0] + u[0] * stepd,
+            self.ref_p[1] + u[1] * stepd,
+            self.ref_p[2] + u[2] * stepd,
+        )
         return (u[0] * speed_mps, u[1] * speed_mps, u[2] * speed_mps)
 
     def _next(self) -> None:

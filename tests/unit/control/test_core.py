@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 from hypothesis import given, settings
@@ -24,9 +25,18 @@ LIMITS = Limits(3.0, 1.0, math.radians(30), 20.0)
 
 
 def cfg(**kw) -> CoreConfig:
-    base = dict(setpoint_kind=SetpointKind.ACCELERATION, kp_pos=2.0, kd_vel=2.5, kp_vel_mode=1.0, limits=LIMITS,
-                odometry_timeout_s=0.2, offboard_entry_s=0.5, request_retry_s=1.0, auto_engage=True,
-                max_offset_m=10.0)
+    base = dict(
+        setpoint_kind=SetpointKind.ACCELERATION,
+        kp_pos=2.0,
+        kd_vel=2.5,
+        kp_vel_mode=1.0,
+        limits=LIMITS,
+        odometry_timeout_s=0.2,
+        offboard_entry_s=0.5,
+        request_retry_s=1.0,
+        auto_engage=True,
+        max_offset_m=10.0,
+    )
     base.update(kw)
     return CoreConfig(**base)
 
@@ -55,8 +65,16 @@ class FakeAutopilot:
                 self.mode = "AUTO.LOITER"
 
 
-def drive(core: ControlCore, ap: FakeAutopilot, t0: float, t1: float, dt: float = 0.005, link_ok=True,
-          odom_fn=odom, commands=None):
+def drive(
+    core: ControlCore,
+    ap: FakeAutopilot,
+    t0: float,
+    t1: float,
+    dt: float = 0.005,
+    link_ok=True,
+    odom_fn=odom,
+    commands=None,
+):
     t = t0
     results = []
     commands = dict(commands or {})
@@ -94,7 +112,7 @@ def test_requests_are_retried_at_the_retry_period():
     arm_times = [r.state.t_s for r in res if Request.ARM in r.requests]
     # Then arming is asked once a second, not at every step
     assert len(arm_times) == 4
-    assert all(b - a >= 0.999 for a, b in zip(arm_times, arm_times[1:], strict=False))
+    assert all(b - a >= 0.999 for a, b in itertools.pairwise(arm_times))
 
 
 def test_stale_odometry_commands_blind_hold_and_stays_until_engage():
@@ -152,15 +170,23 @@ def test_operator_move_refused_beyond_max_offset():
     core, ap = ControlCore(cfg(), [PlanStep("hold", duration_s=100.0)]), FakeAutopilot()
     drive(core, ap, 0.0, 2.0)
     before = core.hold_p
-    core.step(2.0, odom(2.0), vehicle(2.0, "OFFBOARD", True), True,
-              OperatorCommand(2.0, OperatorCommandKind.MOVE, (100.0, 0.0, 0.0)))
+    core.step(
+        2.0,
+        odom(2.0),
+        vehicle(2.0, "OFFBOARD", True),
+        True,
+        OperatorCommand(2.0, OperatorCommandKind.MOVE, (100.0, 0.0, 0.0)),
+    )
     assert core.hold_p == before and "refused" in core.reason
 
 
 @settings(max_examples=150, deadline=None)
 @given(
-    ps=st.lists(st.tuples(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e4, 1e4),
-                          st.floats(-1e4, 1e4)), min_size=5, max_size=40),
+    ps=st.lists(
+        st.tuples(st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e4, 1e4), st.floats(-1e4, 1e4)),
+        min_size=5,
+        max_size=40,
+    ),
     vs=st.floats(allow_nan=True, allow_infinity=True),
     gaps=st.lists(st.booleans(), min_size=5, max_size=40),
 )
@@ -169,7 +195,11 @@ def test_every_setpoint_is_finite_and_within_limits(ps, vs, gaps):
     core, ap = ControlCore(cfg(), [PlanStep("move", offset_ned_m=(3.0, 0.0, 0.0))]), FakeAutopilot()
     t = 0.0
     for i, p in enumerate(ps):
-        o = None if gaps[i % len(gaps)] else Odometry(t, p, (vs, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        o = (
+            None
+            if gaps[i % len(gaps)]
+            else Odometry(t, p, (vs, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        )
         r = core.step(t, o, vehicle(t, ap.mode, ap.armed), True)
         ap.apply(r.requests)
         # Then no setpoint is ever non-finite or outside the limits

@@ -46,8 +46,15 @@ def test_clamp_keeps_direction_and_caps_norm(a):
 
 
 def test_in_limit_setpoint_passes_unchanged():
-    sp = Setpoint(0.0, SetpointKind.ACCELERATION, (0.5, -0.2, 0.1), (0.1, 0.0, 0.0), (1.0, 2.0, -1.5), 0.3,
-                  (1.0, 0.0, 0.0, 0.0))
+    sp = Setpoint(
+        0.0,
+        SetpointKind.ACCELERATION,
+        (0.5, -0.2, 0.1),
+        (0.1, 0.0, 0.0),
+        (1.0, 2.0, -1.5),
+        0.3,
+        (1.0, 0.0, 0.0, 0.0),
+    )
     out, note = enforce(sp, LIMITS)
     assert out == sp and note == ""
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 from flightd.control.plan import PlanRunner, PlanStep
@@ -23,8 +24,12 @@ def run_until(runner: PlanRunner, t_end: float, dt: float = 0.005, follow: bool 
 
 def test_takeoff_hold_move_land_sequence():
     # Given a plan from the ground
-    steps = [PlanStep("takeoff", altitude_m=1.5, speed_mps=0.5), PlanStep("hold", duration_s=2.0),
-             PlanStep("move", offset_ned_m=(1.0, 0.0, 0.0), speed_mps=0.5), PlanStep("land")]
+    steps = [
+        PlanStep("takeoff", altitude_m=1.5, speed_mps=0.5),
+        PlanStep("hold", duration_s=2.0),
+        PlanStep("move", offset_ned_m=(1.0, 0.0, 0.0), speed_mps=0.5),
+        PlanStep("land"),
+    ]
     runner = PlanRunner(steps, (0.0, 0.0, 0.0))
     # When a perfect vehicle follows it
     refs = run_until(runner, 30.0)
@@ -35,13 +40,14 @@ def test_takeoff_hold_move_land_sequence():
     # and took about 3 s climb + 2 s hold + 2 s move
     assert 6.9 < t_end < 7.3
     # and the reference never moved faster than the step speed
-    for (ta, ra), (tb, rb) in zip(refs, refs[1:], strict=False):
+    for (ta, ra), (tb, rb) in itertools.pairwise(refs):
         assert math.dist(ra.p_ned_m, rb.p_ned_m) <= 0.5 * (tb - ta) + 1e-9
 
 
 def test_step_times_out_when_vehicle_does_not_follow():
-    runner = PlanRunner([PlanStep("move", offset_ned_m=(5.0, 0.0, 0.0), speed_mps=1.0, timeout_s=8.0)],
-                        (0.0, 0.0, 0.0))
+    runner = PlanRunner(
+        [PlanStep("move", offset_ned_m=(5.0, 0.0, 0.0), speed_mps=1.0, timeout_s=8.0)], (0.0, 0.0, 0.0)
+    )
     refs = run_until(runner, 20.0, follow=False)
     assert refs[-1][1].failed and "not reached" in refs[-1][1].failed
 
