@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import sys
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
@@ -27,6 +28,10 @@ from flightd.log import get_logger
 from flightd.msgs import SetpointKind
 
 log = get_logger("flightd.app")
+
+# Python hands the GIL over every 5 ms by default: a perception thread between two OpenCV calls
+# could then hold the 200 Hz loop for a whole period. 1 ms bounds that wait (tools/bench_loop.py).
+GIL_SWITCH_INTERVAL_S = 0.001
 
 
 def link_config(profile: Profile) -> LinkConfig:
@@ -102,6 +107,7 @@ class App:
     control: ControlTask
 
     async def run(self, shutdown_trigger: Callable[[], Awaitable[object]]) -> None:
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         await self.link.start()
         try:
             async with asyncio.TaskGroup() as tg:
