@@ -27,14 +27,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import itertools
 
-from flightd.control.core import ControlCore, CoreConfig  # noqa: E402
-from flightd.control.limits import Limits  # noqa: E402
-from flightd.control.plan import PlanStep  # noqa: E402
-from flightd.link.codec import MavCodec  # noqa: E402
-from flightd.link.flavours import Px4Flavour  # noqa: E402
-from flightd.msgs import Autopilot, Odometry, SetpointKind, VehicleStatus  # noqa: E402
+import numpy as np
+
+from flightd.control.core import ControlCore, CoreConfig
+from flightd.control.limits import Limits
+from flightd.control.plan import PlanStep
+from flightd.link.codec import MavCodec
+from flightd.link.flavours import Px4Flavour
+from flightd.msgs import Autopilot, Odometry, SetpointKind, VehicleStatus
 
 RATE_HZ = 200.0
 
@@ -112,7 +114,7 @@ async def control_loop(seconds: float) -> list[float]:
         await asyncio.sleep(max(0.0, next_t - time.monotonic()))
     tr.close()
     sink.close()
-    return [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+    return [b - a for a, b in itertools.pairwise(stamps)]
 
 
 def measure(case: str, seconds: float) -> dict[str, float | str]:
