@@ -92,10 +92,18 @@ class LinkClock:
     def rate(self) -> float:
         return self.sync.rate
 
+    def elapsed_since_local(self, local_s: float) -> float:
+        """Autopilot seconds since the local monotonic instant `local_s` (needs only the rate, so it
+        stays right across the first sync and across an autopilot reboot)."""
+        return self.sync.rate * (time.monotonic() - local_s)
+
     async def sleep(self, dt_s: float) -> None:
-        deadline = self.now_s() + max(0.0, dt_s)
-        while True:
-            left = deadline - self.now_s()
-            if left <= 0:
-                return
-            await asyncio.sleep(min(left / max(self.sync.rate, 1e-3), self.MAX_SLEEP_CHUNK_S))
+        # Accumulate elapsed autopilot time chunk by chunk at the current rate estimate, instead of
+        # comparing absolute times: the absolute clock jumps when it first syncs or the autopilot reboots.
+        left = max(0.0, dt_s)
+        while left > 0.0:
+            rate = max(self.sync.rate, 1e-3)
+            chunk_local = min(left / rate, self.MAX_SLEEP_CHUNK_S)
+            t0 = time.monotonic()
+            await asyncio.sleep(chunk_local)
+            left -= (time.monotonic() - t0) * rate

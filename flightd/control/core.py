@@ -92,7 +92,7 @@ class ControlCore:
 
     def _due(self, req: Request, t_s: float) -> bool:
         last = self._last_request_t.get(req)
-        if last is None or t_s - last >= self.cfg.request_retry_s:
+        if last is None or not 0.0 <= t_s - last < self.cfg.request_retry_s:
             self._last_request_t[req] = t_s
             return True
         return False
@@ -169,6 +169,8 @@ class ControlCore:
 
         if self.mode is ControlMode.ENTERING and fresh is not None:
             assert self._entering_since is not None
+            if t_s < self._entering_since:  # the autopilot clock stepped back: start the count again
+                self._entering_since = t_s
             if offboard and armed:
                 if self.runner is None:
                     self.runner = PlanRunner(self.plan_steps, self.hold_p)

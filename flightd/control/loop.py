@@ -123,7 +123,7 @@ class ControlTask:
                 t_s=round(t_s, 4),
                 ref_p_ned_m=[round(c, 4) for c in self.core.runner.ref_p],
             )
-        if res.changed or t_s - self._last_state_t >= STATE_PUBLISH_PERIOD_S:
+        if res.changed or _elapsed(t_s, self._last_state_t) >= STATE_PUBLISH_PERIOD_S:
             self._last_state_t = t_s
             st = res.state
             self.t_state.publish(
@@ -138,7 +138,7 @@ class ControlTask:
                 )
             )
         if res.setpoint is not None and (
-            res.changed or t_s - self._last_sent_t >= self.setpoint_period_s * 0.999
+            res.changed or _elapsed(t_s, self._last_sent_t) >= self.setpoint_period_s * 0.999
         ):
             self._last_sent_t = t_s
             self.link.send_setpoint(res.setpoint)
@@ -150,7 +150,7 @@ class ControlTask:
 
     def _measure_rate(self, t_s: float) -> None:
         t0, n = self._rate_window
-        if not math.isfinite(t0):
+        if not math.isfinite(t0) or t_s < t0:
             self._rate_window = (t_s, 0)
             return
         n += 1
@@ -212,3 +212,8 @@ class ControlTask:
             "limited": self.core.limited,
             "rejected_odometry": self.core.rejected_odometry,
         }
+
+
+def _elapsed(t_s: float, last_s: float) -> float:
+    """Time since `last_s`; a clock that stepped back (autopilot reboot) counts as long ago."""
+    return t_s - last_s if t_s >= last_s else math.inf

@@ -98,7 +98,7 @@ class MavlinkConnection:
         self.odometry = OdometryComposer()
         self.target_system = config.target_system
         self.target_component = 1
-        self.last_heartbeat_s = float("-inf")  # autopilot time
+        self.last_heartbeat_local_s = float("-inf")  # local monotonic; silence is measured via the rate
         self.last_setpoint_sent_local_s = float("-inf")
         self.vehicle: VehicleStatus | None = None
         self._landed_state = 0
@@ -227,7 +227,7 @@ class MavlinkConnection:
             return
         self.target_component = hdr.srcComponent
         first = not self.connected
-        self.last_heartbeat_s = self.clock.now_s()
+        self.last_heartbeat_local_s = local_s
         if first or self.flavour.target_system != self.target_system:
             self.flavour = flavour_for(int(msg.autopilot), self.target_system, self.target_component)
             self.autopilot = self.flavour.autopilot
@@ -298,19 +298,20 @@ class MavlinkConnection:
         while True:
             await self.clock.sleep(0.1)
             now = self.clock.now_s()
-            if self.connected and now - self.last_heartbeat_s > self.config.heartbeat_timeout_s:
+            silent_s = self.clock.elapsed_since_local(self.last_heartbeat_local_s)
+            if self.connected and silent_s > self.config.heartbeat_timeout_s:
                 self.connected = False
                 self._heard.clear()
                 self.reconnects += 1
                 log.warning(
                     "autopilot link lost",
-                    silent_s=round(now - self.last_heartbeat_s, 2),
+                    silent_s=round(silent_s, 2),
                     timeout_s=self.config.heartbeat_timeout_s,
                 )
                 if isinstance(self.transport, _ReconnectingStream):
                     self.transport.drop()
                 self._publish_link_status()
-            if now - last_status >= LINK_STATUS_PERIOD_S:
+            if not 0.0 <= now - last_status < LINK_STATUS_PERIOD_S:  # also after a clock jump
                 last_status = now
                 self._publish_link_status()
 
