@@ -45,7 +45,7 @@ async def _down(*procs, gcs=None):
 
 
 async def test_daemon_flies_plan_in_offboard_and_lands(tmp_path):
-    ports, sim, gcs, daemon, truth = await _up(2.0, tmp_path, SHORT_PLAN)
+    _ports, sim, gcs, daemon, truth = await _up(2.0, tmp_path, SHORT_PLAN)
     try:
         # When the daemon is up it enters offboard armed
         await gcs.wait(lambda g: g.mode == "OFFBOARD" and g.armed, 40, "offboard and armed")
@@ -75,7 +75,7 @@ async def test_daemon_flies_plan_in_offboard_and_lands(tmp_path):
 
 
 async def test_link_loss_holds_and_resumes_only_when_told(tmp_path):
-    ports, sim, gcs, daemon, truth = await _up(1.0, tmp_path, HOLD_PLAN)
+    ports, sim, gcs, daemon, _truth = await _up(1.0, tmp_path, HOLD_PLAN)
     sim2 = None
     try:
         await daemon.wait_event("control state", 40, mode="active")
@@ -102,7 +102,7 @@ async def test_link_loss_holds_and_resumes_only_when_told(tmp_path):
 
 
 async def test_sigterm_holds_and_hands_over_to_autopilot_hold(tmp_path):
-    ports, sim, gcs, daemon, truth = await _up(1.0, tmp_path, HOLD_PLAN)
+    _ports, sim, gcs, daemon, _truth = await _up(1.0, tmp_path, HOLD_PLAN)
     try:
         await gcs.wait(lambda g: g.mode == "OFFBOARD" and g.armed, 40, "offboard and armed")
         await asyncio.sleep(1.0)
@@ -116,7 +116,7 @@ async def test_sigterm_holds_and_hands_over_to_autopilot_hold(tmp_path):
 
 
 async def test_faster_than_real_time_follows_simulation_clock(tmp_path):
-    ports, sim, gcs, daemon, truth = await _up(4.0, tmp_path, SHORT_PLAN, seed=5)
+    _ports, sim, gcs, daemon, _truth = await _up(4.0, tmp_path, SHORT_PLAN, seed=5)
     try:
         await daemon.wait_event("control state", 60, mode="done")
     finally:
