@@ -146,10 +146,19 @@ def measure(case: str, seconds: float) -> dict[str, float | str]:
     }
 
 
+def median_row(case: str, rs: list[dict[str, float | str]]) -> dict[str, float | str]:
+    out: dict[str, float | str] = {"case": case, "repeats": len(rs)}
+    for k in ("rate_hz", "p50_ms", "p99_ms", "max_ms", "missed", "worker_iterations_per_s"):
+        out[k] = round(statistics.median(float(r[k]) for r in rs), 3)
+    out["p99_ms_each"] = ",".join(str(r["p99_ms"]) for r in rs)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=10.0, help="per case")
     ap.add_argument("--cases", default="idle,opencv,python")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats per case; medians are reported")
     ap.add_argument("--json", action="store_true")
     ap.add_argument(
         "--switch-interval-ms",
@@ -170,7 +179,12 @@ def main() -> int:
         def tqdm(x, **_k):  # type: ignore[no-redef]
             return x
 
-    rows = [measure(c, args.seconds) for c in tqdm(args.cases.split(","), desc="cases", disable=args.json)]
+    cases = args.cases.split(",")
+    runs: dict[str, list[dict[str, float | str]]] = {c: [] for c in cases}
+    # Interleave the cases so that a noisy neighbour on the machine hits all of them alike.
+    for _rep, case in tqdm([(r, c) for r in range(args.repeats) for c in cases], desc="runs", disable=args.json):
+        runs[case].append(measure(case, args.seconds))
+    rows = [median_row(case, runs[case]) for case in cases]
     if args.json:
         print(
             json.dumps(
@@ -187,13 +201,15 @@ def main() -> int:
         f"\ncontrol loop at {RATE_HZ:.0f} Hz, period error |T - 5 ms| ({args.seconds:g} s per case, "
         f"GIL switch interval {sys.getswitchinterval() * 1e3:g} ms)"
     )
+    print(f"medians of {args.repeats} interleaved runs per case")
     print(
         f"{'case':<8} {'rate Hz':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'missed':>7} {'worker it/s':>12}"
+        "  p99 of each run"
     )
     for r in rows:
         print(
             f"{r['case']:<8} {r['rate_hz']:>8} {r['p50_ms']:>8} {r['p99_ms']:>8} {r['max_ms']:>8} "
-            f"{r['missed']:>7} {r['worker_iterations_per_s']:>12}"
+            f"{r['missed']:>7} {r['worker_iterations_per_s']:>12}  {r['p99_ms_each']}"
         )
     return 0
 
