@@ -8,7 +8,10 @@ span UDP datagrams and a truncated one must not swallow the next good frame.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import os
+import struct
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -59,6 +62,40 @@ class CodecStats:
         return d
 
 
+class _VerifyingMAVLink(mavlink.MAVLink):  # type: ignore[misc]
+    """pymavlink's parser with the signature check reordered for untrusted input.
+
+    pymavlink 2.4 stores a stream's signing timestamp before it checks the signature, so one forged
+    frame with a far-future timestamp makes every later genuine frame "old" and locks the sender
+    out; and it offers frames whose signature failed to `allow_unsigned_callback`, so an ACCEPT link
+    took them as if unsigned. Here the signature is verified first and a failed one is remembered,
+    so the callback can refuse it.
+    """
+
+    NEW_STREAM_MAX_LAG = 6_000_000  # signing units (10 us): a new stream may start 60 s behind us
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.bad_signature = False  # the frame being decoded carried a signature that failed
+
+    def check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        s = self.signing
+        link_id = msgbuf[-13]
+        t_low, t_high = struct.unpack("<IH", msgbuf[-12:-6])
+        timestamp = t_low | (t_high << 32)
+        digest = hashlib.sha256(s.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        ok = hmac.compare_digest(digest, bytes(msgbuf[-6:]))
+        key = (link_id, src_system, src_component)
+        if ok:
+            last = s.stream_timestamps.get(key)
+            ok = timestamp > last if last is not None else timestamp + self.NEW_STREAM_MAX_LAG >= s.timestamp
+        self.bad_signature = not ok
+        if ok:
+            s.stream_timestamps[key] = timestamp
+            s.timestamp = max(s.timestamp, timestamp)
+        return ok
+
+
 class MavCodec:
     def __init__(self, system_id: int, component_id: int, signing: SigningConfig | None = None) -> None:
         self.signing = signing
@@ -69,7 +106,7 @@ class MavCodec:
         self._parsers: dict[Any, Any] = {None: self.mav}
 
     def _new_mavlink(self, system_id: int, component_id: int) -> Any:
-        mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        mav = _VerifyingMAVLink(None, srcSystem=system_id, srcComponent=component_id)
         mav.robust_parsing = True
         if self.signing is not None:
             mav.signing.secret_key = self.signing.key
@@ -87,8 +124,11 @@ class MavCodec:
     def component_id(self) -> int:
         return int(self.mav.srcComponent)
 
-    def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
+    def _allow_unsigned(self, mav: Any, msg_id: int) -> bool:
         assert self.signing is not None
+        if mav.bad_signature:
+            mav.bad_signature = False
+            return False  # a signature that failed is not "unsigned", whatever the policy
         return self.signing.unsigned is UnsignedPolicy.ACCEPT or msg_id == MSG_ID_RADIO_STATUS
 
     # --- encoding -------------------------------------------------------------------------------

@@ -82,9 +82,9 @@ async def test_link_loss_holds_and_resumes_only_when_told(tmp_path):
         await asyncio.sleep(2.0)
         # When the autopilot disappears
         await sim.stop(signal.SIGKILL)
-        # Then the daemon declares the link lost and holds, saying why
+        # Then the daemon holds at once on stale odometry, and declares the link lost after the timeout
+        await daemon.wait_event("control state", 5, mode="hold", reason="odometry stale")
         await daemon.wait_event("autopilot link lost", 15)
-        await daemon.wait_event("control state", 5, mode="hold", reason="autopilot link lost")
         # When an autopilot comes back on the same port
         sim2 = await start_sim(ports, speed=1.0, seed=4)
         await daemon.wait_event("odometry streaming", 30)
