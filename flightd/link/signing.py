@@ -45,7 +45,9 @@ def load_key(path: str | os.PathLike[str], *, require_private: bool = True) -> b
             f"run: chmod 600 {p}"
         )
     raw = p.read_bytes()
-    if len(raw) == 32:
+    # 32 bytes of binary is a raw key; 32 printable characters is a passphrase (a random key is
+    # printable with odds of about 1e-14), so MAVProxy's passphrase keys match.
+    if len(raw) == 32 and not (raw.isascii() and raw.decode("ascii").isprintable()):
         return raw
     text = raw.strip()
     if not text:

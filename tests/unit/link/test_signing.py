@@ -93,3 +93,16 @@ def test_signing_timestamp_counts_10us_since_2015(monkeypatch: pytest.MonkeyPatc
     # Given the wall clock one second after the signing epoch, the timestamp is 100 000 units.
     monkeypatch.setattr("flightd.link.signing.time.time", lambda: SIGNING_EPOCH_UNIX_S + 1.0)
     assert signing_timestamp_now() == 100_000
+
+
+def test_a_32_character_passphrase_is_hashed_not_taken_raw(tmp_path):
+    # Given a 32-character passphrase saved without a newline (as `echo -n` writes it)
+    import hashlib
+
+    phrase = b"correct horse battery staple 123"
+    assert len(phrase) == 32
+    p = tmp_path / "k"
+    p.write_bytes(phrase)
+    p.chmod(0o600)
+    # Then it is derived as MAVProxy derives it, not used as the key bytes themselves
+    assert load_key(p) == hashlib.sha256(phrase).digest()
