@@ -97,8 +97,6 @@ def test_signing_timestamp_counts_10us_since_2015(monkeypatch: pytest.MonkeyPatc
 
 def test_a_32_character_passphrase_is_hashed_not_taken_raw(tmp_path):
     # Given a 32-character passphrase saved without a newline (as `echo -n` writes it)
-    import hashlib
-
     phrase = b"correct horse battery staple 123"
     assert len(phrase) == 32
     p = tmp_path / "k"
