@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import Any
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -147,3 +148,87 @@ class OperatorCommand:
     offset_ned_m: Vec3 = ZERO3
     source: str = "operator"
     extra: dict[str, float] = field(default_factory=dict)
+
+
+# --- perception ------------------------------------------------------------------------------------
+# numpy arrays travel inside these frozen messages; producers never mutate an array after publishing.
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CameraFrame:
+    """One RGB image. Published by sensors/ (camera backends), read by perception/.
+
+    `image` is HxWx3 uint8 BGR (OpenCV order) or HxW uint8 grey. `t_s` is the capture time on the
+    daemon clock. `arm_angle_rad` is the camera-arm tilt at capture when the backend knows it.
+    """
+
+    t_s: float
+    frame_id: int
+    image: Any
+    camera: str = "rgb"
+    arm_angle_rad: float | None = None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ToFFrame:
+    """One ToF capture as a structured point cloud in the ToF optical frame (x right, y down, z fwd).
+
+    `points_m` is HxWx3 float32, NaN where the sensor has no valid return.
+    """
+
+    t_s: float
+    frame_id: int
+    points_m: Any
+
+
+@dataclass(frozen=True, slots=True)
+class Detection2D:
+    """One detector hit in raw (distorted) image pixels."""
+
+    u_px: float
+    v_px: float
+    size_px: float  # blob diameter or box side
+    confidence: float  # 1.0 for the blob detector
+    class_id: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Detections:
+    """All hits of one frame. Published by perception/ (detector), read by the depth lift."""
+
+    t_s: float
+    frame_id: int
+    detector: str
+    items: tuple[Detection2D, ...]
+    latency_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class TargetPoint:
+    """A detection lifted to 3D in the RGB camera frame (OpenCV optical)."""
+
+    p_cam_m: Vec3
+    valid: bool  # False when no depth was available at that pixel
+    u_px: float
+    v_px: float
+    confidence: float
+
+
+@dataclass(frozen=True, slots=True)
+class Detections3D:
+    """Detections with depth. Published by perception/ (depth lift), read by tracking/."""
+
+    t_s: float
+    frame_id: int
+    points: tuple[TargetPoint, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class WallPlane:
+    """The wall as seen by the ToF, in the RGB camera frame: points x with n . x + d = 0."""
+
+    t_s: float
+    n_cam: Vec3  # unit normal, pointing from the wall towards the camera
+    d_m: float
+    inlier_ratio: float
+    valid: bool
