@@ -49,7 +49,7 @@ class KannalaBrandtCamera:
         return KannalaBrandtCamera(**THESIS_CAMERA)  # type: ignore[arg-type]
 
     @property
-    def K(self) -> FloatArray:  # noqa: N802  (the conventional name of the intrinsic matrix)
+    def K(self) -> FloatArray:  # the conventional name of the intrinsic matrix
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def scaled(self, factor: float) -> KannalaBrandtCamera:
