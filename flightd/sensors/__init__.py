@@ -1,0 +1,1 @@
+"""Sensor ingest: camera and ToF backends behind one interface (opencv, sim, replay)."""

@@ -1,0 +1,251 @@
+"""Camera and ToF backends. Each one publishes on the bus and keeps a SourceHealth.
+
+Publishes: `camera` (CameraFrame), `tof` (ToFFrame).
+
+- `SimSensorClient` reads the simulator's sensor stream (TCP on loopback, flightd.sensors.wire
+  framing) like a driver reads a device; frames carry simulation time, which is the autopilot
+  clock the daemon runs on. It reconnects when the simulator restarts.
+- `OpenCVCamera` opens a device index, a /dev/video path, a GStreamer pipeline string or a video
+  file with cv2.VideoCapture in a worker thread; frames are stamped at grab time on the host's
+  monotonic clock and mapped onto the daemon clock through the link's time sync.
+- `ReplaySource` plays back a directory of recorded frames (`frames.jsonl` index + .npy/.png files)
+  at their recorded timestamps.
+- A vendor ToF SDK plugs in by subclassing `FrameSourceBase` and calling `self.deliver_tof(...)`
+  from its callback (see `VendorToFAdapter`).
+
+A malformed frame (wrong shape or dtype, an all-NaN cloud) is counted as rejected and dropped:
+the pipeline keeps running on the next one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flightd.bus import Bus
+from flightd.log import get_logger
+from flightd.msgs import CameraFrame, ToFFrame
+from flightd.sensors.health import SourceHealth
+from flightd.sensors.wire import FrameDecoder, FrameKind
+
+log = get_logger("flightd.sensors")
+
+RECONNECT_S = 0.5  # simulator sensor socket retry period
+SIM_CONNECT_TIMEOUT_S = 2.0
+
+
+def valid_rgb(img: Any) -> bool:
+    return (
+        isinstance(img, np.ndarray)
+        and img.dtype == np.uint8
+        and img.ndim in (2, 3)
+        and img.size > 0
+        and (img.ndim == 2 or img.shape[2] in (1, 3))
+    )
+
+
+def valid_cloud(pts: Any) -> bool:
+    if not (isinstance(pts, np.ndarray) and pts.ndim == 3 and pts.shape[2] == 3 and pts.size > 0):
+        return False
+    return bool(np.isfinite(pts[..., 2]).any())
+
+
+class FrameSourceBase:
+    """Common delivery path: validation, health accounting, bus publication."""
+
+    def __init__(self, bus: Bus, name: str, now_s: Callable[[], float], rate_hz: float) -> None:
+        self.bus = bus
+        self.now_s = now_s
+        self.t_camera = bus.topic("camera", CameraFrame)
+        self.t_tof = bus.topic("tof", ToFFrame)
+        self.rgb = SourceHealth(f"{name}.rgb", rate_hz)
+        self.tof = SourceHealth(f"{name}.tof", rate_hz)
+
+    def deliver_rgb(self, frame_id: int, t_s: float, image: Any, arm_angle_rad: float | None = None) -> bool:
+        if not valid_rgb(image) or not math.isfinite(t_s):
+            self.rgb.rejected += 1
+            return False
+        self.rgb.on_frame(frame_id, t_s, self.now_s())
+        self.t_camera.publish(CameraFrame(t_s, frame_id, image, arm_angle_rad=arm_angle_rad))
+        return True
+
+    def deliver_tof(self, frame_id: int, t_s: float, points_m: Any) -> bool:
+        if not valid_cloud(points_m) or not math.isfinite(t_s):
+            self.tof.rejected += 1
+            return False
+        self.tof.on_frame(frame_id, t_s, self.now_s())
+        self.t_tof.publish(ToFFrame(t_s, frame_id, points_m.astype(np.float32, copy=False)))
+        return True
+
+    def status(self) -> dict[str, Any]:
+        now = self.now_s()
+        self.rgb.update(now)
+        self.tof.update(now)
+        return {"rgb": self.rgb.as_dict(), "tof": self.tof.as_dict()}
+
+
+class SimSensorClient(FrameSourceBase):
+    def __init__(
+        self, bus: Bus, host: str, port: int, now_s: Callable[[], float], rate_hz: float = 30.0
+    ) -> None:
+        super().__init__(bus, "sim", now_s, rate_hz)
+        self.host, self.port = host, port
+        self.decoder = FrameDecoder()
+        self.connects = 0
+
+    async def run(self) -> None:
+        while True:
+            try:
+                async with asyncio.timeout(SIM_CONNECT_TIMEOUT_S):
+                    reader, writer = await asyncio.open_connection(self.host, self.port)
+            except (OSError, TimeoutError):
+                await asyncio.sleep(RECONNECT_S)
+                continue
+            self.connects += 1
+            log.info("sim sensors connected", host=self.host, port=self.port)
+            self.decoder = FrameDecoder()
+            try:
+                while True:
+                    data = await reader.read(1 << 20)
+                    if not data:
+                        break
+                    for f in self.decoder.feed(data):
+                        if f.kind is FrameKind.RGB:
+                            self.deliver_rgb(f.frame_id, f.t_s, f.array, f.extra.get("arm_angle_rad"))
+                        elif f.kind is FrameKind.TOF:
+                            self.deliver_tof(f.frame_id, f.t_s, f.array)
+            except OSError as e:
+                log.warning("sim sensors read failed", error=str(e))
+            finally:
+                writer.close()
+                with contextlib.suppress(OSError):
+                    await writer.wait_closed()
+            log.warning("sim sensors disconnected; retrying")
+            await asyncio.sleep(RECONNECT_S)
+
+
+class OpenCVCamera(FrameSourceBase):
+    """cv2.VideoCapture in a thread. `source`: "0" (index), "/dev/video0", a GStreamer pipeline, a file."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        source: str,
+        now_s: Callable[[], float],
+        local_to_daemon: Callable[[float], float],
+        width: int = 0,
+        height: int = 0,
+        rate_hz: float = 30.0,
+    ) -> None:
+        super().__init__(bus, "opencv", now_s, rate_hz)
+        self.source, self.width, self.height = source, width, height
+        self.local_to_daemon = local_to_daemon
+        self._stop = threading.Event()
+
+    def _open(self) -> Any:
+        import cv2
+
+        src: Any = int(self.source) if self.source.isdigit() else self.source
+        api = cv2.CAP_GSTREAMER if isinstance(src, str) and "!" in src else cv2.CAP_ANY
+        cap = cv2.VideoCapture(src, api)
+        if self.width and self.height:
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+        return cap
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        await loop.run_in_executor(None, self._capture_loop, loop)
+        self.rgb.ended = True
+        log.warning("camera source ended", source=self.source)
+
+    def _capture_loop(self, loop: asyncio.AbstractEventLoop) -> None:
+        cap = self._open()
+        if not cap.isOpened():
+            log.error("camera could not be opened", source=self.source)
+            return
+        frame_id = 0
+        try:
+            while not self._stop.is_set():
+                ok, img = cap.read()
+                t_local = time.monotonic()
+                if not ok:
+                    return
+                frame_id += 1
+                t_s = self.local_to_daemon(t_local)
+                loop.call_soon_threadsafe(self.deliver_rgb, frame_id, t_s, img)
+        finally:
+            cap.release()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
+class ReplaySource(FrameSourceBase):
+    """Plays `frames.jsonl` ({"kind": "rgb"|"tof", "frame_id", "t_s", "file"}) from a directory.
+
+    `speed` scales the pauses between frames (0 = as fast as possible, for deterministic reruns).
+    """
+
+    def __init__(
+        self, bus: Bus, directory: str | Path, now_s: Callable[[], float], speed: float = 1.0
+    ) -> None:
+        super().__init__(bus, "replay", now_s, 30.0)
+        self.dir = Path(directory)
+        self.speed = speed
+        index = self.dir / "frames.jsonl"
+        if not index.exists():
+            raise FileNotFoundError(f"replay: {index} not found")
+        self.index = [json.loads(line) for line in index.read_text().splitlines() if line.strip()]
+
+    async def run(self) -> None:
+        import cv2
+
+        t_prev: float | None = None
+        for row in self.index:
+            if t_prev is not None and self.speed > 0:
+                await asyncio.sleep(max(0.0, (row["t_s"] - t_prev) / self.speed))
+            t_prev = row["t_s"]
+            path = self.dir / row["file"]
+            try:
+                data = np.load(path) if path.suffix == ".npy" else cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            except (OSError, ValueError) as e:
+                log.warning("replay frame unreadable", file=str(path), error=str(e))
+                (self.rgb if row["kind"] == "rgb" else self.tof).rejected += 1
+                continue
+            if row["kind"] == "rgb":
+                self.deliver_rgb(int(row["frame_id"]), float(row["t_s"]), data, row.get("arm_angle_rad"))
+            else:
+                self.deliver_tof(int(row["frame_id"]), float(row["t_s"]), data)
+            await asyncio.sleep(0)
+        self.rgb.ended = self.tof.ended = True
+
+
+class VendorToFAdapter(FrameSourceBase):
+    """Adapter point for a vendor ToF SDK: call `on_sdk_frame` from the SDK's callback thread with
+    the cloud as an HxWx3 float32 array in metres (NaN invalid) and the capture time on the host's
+    monotonic clock; it is validated, stamped on the daemon clock and published on the loop."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        loop: asyncio.AbstractEventLoop,
+        now_s: Callable[[], float],
+        local_to_daemon: Callable[[float], float],
+        rate_hz: float = 30.0,
+    ) -> None:
+        super().__init__(bus, "vendor", now_s, rate_hz)
+        self.loop = loop
+        self.local_to_daemon = local_to_daemon
+
+    def on_sdk_frame(self, frame_id: int, t_local_s: float, points_m: np.ndarray) -> None:
+        self.loop.call_soon_threadsafe(self.deliver_tof, frame_id, self.local_to_daemon(t_local_s), points_m)

@@ -1,0 +1,140 @@
+"""Framing of sensor frames on a byte stream (simulator -> daemon's `sim` backend, and recordings).
+
+One frame on the wire:
+
+    magic  u32  0x46444653 ("SFDF" little-endian)     header_len u16   version u8   kind u8
+    frame_id u64   t_s f64   dtype u8   ndim u8   shape ndim x u32   extra_len u32   payload_len u64
+    extra: UTF-8 JSON (pose truth, exposure, arm angle ...)   payload: C-order array bytes
+
+The decoder is a pure incremental parser: it never raises on garbage, resynchronises on the magic,
+refuses absurd sizes (counted as `rejected`), and returns whole frames only.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import struct
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+MAGIC = 0x46444653
+VERSION = 1
+_HEAD = struct.Struct("<IHBBQdBB")  # magic, header_len, version, kind, frame_id, t_s, dtype, ndim
+_TAIL = struct.Struct("<IQ")  # extra_len, payload_len
+MAX_NDIM = 4
+MAX_PAYLOAD_BYTES = 64 * 1024 * 1024  # a 4K RGB frame is 25 MB; anything bigger is corruption
+MAX_EXTRA_BYTES = 1024 * 1024
+
+DTYPES = {0: np.uint8, 1: np.uint16, 2: np.float32, 3: np.float64, 4: np.int32}
+DTYPE_CODES = {np.dtype(v): k for k, v in DTYPES.items()}
+
+
+class FrameKind(enum.IntEnum):
+    RGB = 1
+    TOF = 2
+    DEPTH = 3  # depth image (uint16 mm or float32 m)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class WireFrame:
+    kind: FrameKind
+    frame_id: int
+    t_s: float
+    array: np.ndarray
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def encode_frame(
+    kind: FrameKind, frame_id: int, t_s: float, array: np.ndarray, extra: dict[str, Any] | None = None
+) -> list[bytes | memoryview]:
+    """Header + payload as a list of buffers (for writelines: the array is not copied)."""
+    arr = np.ascontiguousarray(array)
+    code = DTYPE_CODES.get(arr.dtype)
+    if code is None:
+        raise ValueError(
+            f"dtype {arr.dtype} cannot be framed; allowed: {sorted(str(np.dtype(d)) for d in DTYPES.values())}"
+        )
+    if not 1 <= arr.ndim <= MAX_NDIM:
+        raise ValueError(f"array must have 1..{MAX_NDIM} dimensions, has {arr.ndim}")
+    extra_b = json.dumps(extra or {}, separators=(",", ":")).encode()
+    shape = struct.pack(f"<{arr.ndim}I", *arr.shape)
+    header_len = _HEAD.size + len(shape) + _TAIL.size
+    head = _HEAD.pack(MAGIC, header_len, VERSION, int(kind), frame_id, t_s, code, arr.ndim) + shape
+    head += _TAIL.pack(len(extra_b), arr.nbytes)
+    return [head, extra_b, memoryview(arr).cast("B")]
+
+
+class FrameDecoder:
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.frames = 0
+        self.rejected = 0
+        self.skipped_bytes = 0
+
+    def feed(self, data: bytes) -> list[WireFrame]:
+        self._buf += data
+        out: list[WireFrame] = []
+        while True:
+            f = self._next()
+            if f is None:
+                return out
+            out.append(f)
+
+    def _resync(self) -> None:
+        idx = self._buf.find(struct.pack("<I", MAGIC), 1)
+        drop = idx if idx > 0 else max(0, len(self._buf) - 3)
+        self.skipped_bytes += drop
+        del self._buf[:drop]
+
+    def _next(self) -> WireFrame | None:
+        while True:
+            if len(self._buf) < _HEAD.size:
+                return None
+            magic, header_len, version, kind, frame_id, t_s, dtype, ndim = _HEAD.unpack_from(self._buf)
+            if magic != MAGIC:
+                self._resync()
+                continue
+            expect_len = _HEAD.size + 4 * ndim + _TAIL.size
+            if (
+                version != VERSION
+                or not 1 <= ndim <= MAX_NDIM
+                or header_len != expect_len
+                or dtype not in DTYPES
+                or kind not in FrameKind._value2member_map_
+            ):
+                self.rejected += 1
+                self._resync()
+                continue
+            if len(self._buf) < header_len:
+                return None
+            shape = struct.unpack_from(f"<{ndim}I", self._buf, _HEAD.size)
+            extra_len, payload_len = _TAIL.unpack_from(self._buf, _HEAD.size + 4 * ndim)
+            item = np.dtype(DTYPES[dtype]).itemsize
+            if (
+                extra_len > MAX_EXTRA_BYTES
+                or payload_len > MAX_PAYLOAD_BYTES
+                or payload_len != item * int(np.prod(shape, dtype=np.int64))
+            ):
+                self.rejected += 1
+                self._resync()
+                continue
+            total = header_len + extra_len + payload_len
+            if len(self._buf) < total:
+                return None
+            try:
+                extra = json.loads(bytes(self._buf[header_len : header_len + extra_len]) or b"{}")
+                if not isinstance(extra, dict):
+                    raise ValueError("extra is not an object")
+            except ValueError:
+                self.rejected += 1
+                del self._buf[:total]
+                continue
+            arr = np.frombuffer(
+                bytes(self._buf[header_len + extra_len : total]), dtype=DTYPES[dtype]
+            ).reshape(shape)
+            del self._buf[:total]
+            self.frames += 1
+            return WireFrame(FrameKind(kind), frame_id, t_s, arr, extra)
