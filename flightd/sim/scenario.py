@@ -56,7 +56,9 @@ class VehicleConfig:
 
     def validate(self) -> None:
         if self.initial_p_ned_m[2] > 0.0:
-            raise ConfigError(f"initial_p_ned_m[2] = {self.initial_p_ned_m[2]:g} is below the ground (z_ned > 0)")
+            raise ConfigError(
+                f"initial_p_ned_m[2] = {self.initial_p_ned_m[2]:g} is below the ground (z_ned > 0)"
+            )
         if 1_000_000 % self.physics_rate_hz != 0:
             raise ConfigError(
                 f"physics_rate_hz = {self.physics_rate_hz} must divide 1000000 (step is whole microseconds)"
@@ -77,7 +79,9 @@ class WindConfig:
 class OdometryConfig:
     """What the simulated estimator reports: truth + white noise + a slow random-walk position drift."""
 
-    ekf_init_s: float = param(1.0, "s", 0.0, 60.0, "sim time before the estimator is ready (no arming before)")
+    ekf_init_s: float = param(
+        1.0, "s", 0.0, 60.0, "sim time before the estimator is ready (no arming before)"
+    )
     pos_std_m: float = param(0.002, "m", 0.0, 1.0, "white noise on reported position")
     vel_std_mps: float = param(0.01, "m/s", 0.0, 1.0, "white noise on reported velocity")
     att_std_deg: float = param(0.05, "deg", 0.0, 10.0, "white noise on reported attitude, per axis")
@@ -112,13 +116,17 @@ class ServoConfig:
 
     def validate(self) -> None:
         if self.pwm_max_us <= self.pwm_min_us:
-            raise ConfigError(f"pwm_max_us = {self.pwm_max_us:g} must exceed pwm_min_us = {self.pwm_min_us:g}")
+            raise ConfigError(
+                f"pwm_max_us = {self.pwm_max_us:g} must exceed pwm_min_us = {self.pwm_min_us:g}"
+            )
         if self.angle_at_pwm_min_deg == self.angle_at_pwm_max_deg:
             raise ConfigError("angle_at_pwm_min_deg and angle_at_pwm_max_deg must differ")
         lo = min(self.angle_at_pwm_min_deg, self.angle_at_pwm_max_deg)
         hi = max(self.angle_at_pwm_min_deg, self.angle_at_pwm_max_deg)
         if not lo <= self.initial_angle_deg <= hi:
-            raise ConfigError(f"initial_angle_deg = {self.initial_angle_deg:g} is outside the servo range [{lo:g}, {hi:g}]")
+            raise ConfigError(
+                f"initial_angle_deg = {self.initial_angle_deg:g} is outside the servo range [{lo:g}, {hi:g}]"
+            )
 
 
 @dataclass(frozen=True)
@@ -128,8 +136,12 @@ class AutopilotConfig:
     boot_mode: str = param("AUTO.LOITER", "", doc="mode after boot", choices=("AUTO.LOITER", "POSCTL"))
     offboard_loss_timeout_s: float = param(1.0, "s", 0.1, 60.0, "COM_OF_LOSS_T: offboard setpoint timeout")
     takeoff_alt_m: float = param(2.5, "m", 0.5, 100.0, "MIS_TAKEOFF_ALT: AUTO.TAKEOFF climbs this high")
-    disarm_preflight_s: float = param(10.0, "s", 0.0, 600.0, "COM_DISARM_PRFLT: disarm if no takeoff (0: off)")
-    disarm_land_s: float = param(2.0, "s", 0.0, 600.0, "COM_DISARM_LAND: disarm this long after landing (0: off)")
+    disarm_preflight_s: float = param(
+        10.0, "s", 0.0, 600.0, "COM_DISARM_PRFLT: disarm if no takeoff (0: off)"
+    )
+    disarm_land_s: float = param(
+        2.0, "s", 0.0, 600.0, "COM_DISARM_LAND: disarm this long after landing (0: off)"
+    )
     xy_vel_max_mps: float = param(5.0, "m/s", 0.1, 20.0, "MPC_XY_VEL_MAX: horizontal speed limit")
     z_vel_max_up_mps: float = param(2.0, "m/s", 0.1, 10.0, "MPC_Z_VEL_MAX_UP: climb rate limit")
     z_vel_max_dn_mps: float = param(1.5, "m/s", 0.1, 10.0, "MPC_Z_VEL_MAX_DN: descent rate limit")
@@ -138,11 +150,23 @@ class AutopilotConfig:
     acc_down_max_mps2: float = param(3.0, "m/s^2", 0.1, 9.0, "MPC_ACC_DOWN_MAX: downward acceleration limit")
     land_speed_mps: float = param(0.7, "m/s", 0.1, 5.0, "MPC_LAND_SPEED: AUTO.LAND descent rate")
     takeoff_speed_mps: float = param(1.5, "m/s", 0.1, 5.0, "MPC_TKO_SPEED: AUTO.TAKEOFF climb rate")
-    rtl_return_alt_m: float = param(5.0, "m", 0.5, 200.0, "RTL_RETURN_ALT: AUTO.RTL returns at least this high")
+    rtl_return_alt_m: float = param(
+        5.0, "m", 0.5, 200.0, "RTL_RETURN_ALT: AUTO.RTL returns at least this high"
+    )
     xy_pos_gain_per_s: float = param(1.0, "1/s", 0.0, 10.0, "MPC_XY_P: position error to velocity")
-    xy_vel_gain_per_s: float = param(3.0, "1/s", 0.1, 30.0, "MPC_XY_VEL_P_ACC: velocity error to acceleration")
+    xy_vel_gain_per_s: float = param(
+        3.0, "1/s", 0.1, 30.0, "MPC_XY_VEL_P_ACC: velocity error to acceleration"
+    )
+    xy_vel_i_gain_per_s2: float = param(
+        0.4, "1/s^2", 0.0, 10.0, "MPC_XY_VEL_I_ACC: integral of velocity error (drag, wind)"
+    )
     z_pos_gain_per_s: float = param(1.0, "1/s", 0.0, 10.0, "MPC_Z_P: altitude error to climb rate")
-    z_vel_gain_per_s: float = param(4.0, "1/s", 0.1, 30.0, "MPC_Z_VEL_P_ACC: climb-rate error to acceleration")
+    z_vel_gain_per_s: float = param(
+        4.0, "1/s", 0.1, 30.0, "MPC_Z_VEL_P_ACC: climb-rate error to acceleration"
+    )
+    z_vel_i_gain_per_s2: float = param(
+        1.0, "1/s^2", 0.0, 10.0, "MPC_Z_VEL_I_ACC: integral of climb-rate error"
+    )
 
 
 @dataclass(frozen=True)
@@ -180,7 +204,9 @@ def servo_angle_from_pwm_rad(cfg: ServoConfig, pwm_us: float) -> float:
 
 def servo_pwm_from_angle_us(cfg: ServoConfig, angle_rad: float) -> float:
     """Arm tilt -> PWM, the inverse of `servo_angle_from_pwm_rad`, clamped to the PWM range."""
-    frac = (math.degrees(angle_rad) - cfg.angle_at_pwm_min_deg) / (cfg.angle_at_pwm_max_deg - cfg.angle_at_pwm_min_deg)
+    frac = (math.degrees(angle_rad) - cfg.angle_at_pwm_min_deg) / (
+        cfg.angle_at_pwm_max_deg - cfg.angle_at_pwm_min_deg
+    )
     frac = min(1.0, max(0.0, frac))
     return cfg.pwm_min_us + frac * (cfg.pwm_max_us - cfg.pwm_min_us)
 

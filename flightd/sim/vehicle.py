@@ -144,7 +144,7 @@ def q_yaw(q: Quat) -> float:
 
 def q_tilt_rad(q: Quat) -> float:
     """Angle between the body z axis and the world z axis."""
-    w, x, y, z = q
+    x, y = q[1], q[2]
     c = 1.0 - 2.0 * (x * x + y * y)  # R33
     return math.acos(max(-1.0, min(1.0, c)))
 
@@ -319,8 +319,14 @@ class Vehicle:
 
     def truth(self) -> TrueState:
         return TrueState(
-            self.t_s, self.p_ned_m, self.v_ned_mps, self.a_ned_mps2, self.q, self.w_frd_radps,
-            self.wind_ned_mps, self.on_ground,
+            self.t_s,
+            self.p_ned_m,
+            self.v_ned_mps,
+            self.a_ned_mps2,
+            self.q,
+            self.w_frd_radps,
+            self.wind_ned_mps,
+            self.on_ground,
         )
 
     def estimate(self) -> Estimate:
@@ -434,18 +440,42 @@ class Vehicle:
         self.vx, self.vy, self.vz = vx, vy, vz
         self.ax, self.ay, self.az = anx, any_, anz
 
-        self._step_attitude(q_sp_wxyz, w_ff_frd_radps, dt)
+        self._step_attitude(q_sp_wxyz, w_ff_frd_radps, dt, armed)
 
         self.steps += 1
         self._step_drift()
         self._estimate = self._make_estimate()
         self._imu = self._make_imu()
 
-    def _step_attitude(self, q_sp: Quat, w_ff: Vec3, dt: float) -> None:
+    def _step_attitude(self, q_sp: Quat, w_ff: Vec3, dt: float, armed: bool) -> None:
         cfg = self.cfg
         q = self.q
-        if not (math.isfinite(q_sp[0]) and math.isfinite(q_sp[1]) and math.isfinite(q_sp[2])
-                and math.isfinite(q_sp[3])):
+        if not armed:
+            # No control torque: the rates die out (rotor and ground damping), the attitude stays.
+            dx = dy = dz = 0.0
+        else:
+            dx, dy, dz = self._rate_demand(q, q_sp, w_ff)
+        inv_tau = 1.0 / cfg.rate_tau_s
+        ex, ey, ez = (dx - self.wx) * inv_tau, (dy - self.wy) * inv_tau, (dz - self.wz) * inv_tau
+        n = math.sqrt(ex * ex + ey * ey + ez * ez)
+        if n > self._max_ang_accel:
+            k = self._max_ang_accel / n
+            ex, ey, ez = ex * k, ey * k, ez * k
+        self.wx += ex * dt
+        self.wy += ey * dt
+        self.wz += ez * dt
+        # q <- q * exp(w dt): body rates rotate the body frame.
+        self.q = q_normalized(q_mul(q, q_from_rotvec(self.wx * dt, self.wy * dt, self.wz * dt)))
+
+    def _rate_demand(self, q: Quat, q_sp: Quat, w_ff: Vec3) -> Vec3:
+        """Body-rate demand: P on the tilt-limited attitude error plus feedforward, norm-limited."""
+        cfg = self.cfg
+        if not (
+            math.isfinite(q_sp[0])
+            and math.isfinite(q_sp[1])
+            and math.isfinite(q_sp[2])
+            and math.isfinite(q_sp[3])
+        ):
             q_sp = q
         q_sp = limit_tilt(q_normalized(q_sp), self._max_tilt_rad)
         if not _finite3(w_ff):
@@ -458,17 +488,7 @@ class Vehicle:
         if n > self._max_rate_radps:
             k = self._max_rate_radps / n
             dx, dy, dz = dx * k, dy * k, dz * k
-        inv_tau = 1.0 / cfg.rate_tau_s
-        ex, ey, ez = (dx - self.wx) * inv_tau, (dy - self.wy) * inv_tau, (dz - self.wz) * inv_tau
-        n = math.sqrt(ex * ex + ey * ey + ez * ez)
-        if n > self._max_ang_accel:
-            k = self._max_ang_accel / n
-            ex, ey, ez = ex * k, ey * k, ez * k
-        self.wx += ex * dt
-        self.wy += ey * dt
-        self.wz += ez * dt
-        # q <- q * exp(w dt): body rates rotate the body frame.
-        self.q = q_normalized(q_mul(q, q_from_rotvec(self.wx * dt, self.wy * dt, self.wz * dt)))
+        return (dx, dy, dz)
 
     # --- measurement models -----------------------------------------------------------------------
 

@@ -1,0 +1,159 @@
+"""`flightd sim`: a simulated PX4-like autopilot on UDP, for SITL tests and demos.
+
+    flightd sim [--scenario FILE] [--speed X] [--seed N] [--truth-log FILE] [--duration S] ...
+    python -m flightd.sim.main ...   (the same)
+
+Exit codes: 0 after --duration, SIGINT or SIGTERM; 2 for a bad scenario or argument; 1 when a
+socket cannot be bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+import sys
+from typing import TextIO
+
+from flightd.log import configure_logging, get_logger
+from flightd.schema import ConfigError
+from flightd.sim.autopilot import LINK_NAMES, Autopilot
+from flightd.sim.scenario import Scenario, load_scenario
+from flightd.sim.server import LinkSpec, SimServer
+
+log = get_logger("flightd.sim")
+
+MAX_SPEED = 1000.0  # beyond this the pacing is meaningless: use 0 (unpaced)
+
+
+def _port(text: str) -> int:
+    v = int(text)
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"port {v} outside [0, 65535]")
+    return v
+
+
+def _remote_port(text: str) -> int:
+    v = _port(text)
+    if v == 0:
+        raise argparse.ArgumentTypeError("a destination port cannot be 0")
+    return v
+
+
+def _speed(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v <= MAX_SPEED:
+        raise argparse.ArgumentTypeError(f"speed {v:g} outside [0, {MAX_SPEED:g}] (0 = as fast as possible)")
+    return v
+
+
+def _positive(text: str) -> float:
+    v = float(text)
+    if not v > 0.0:
+        raise argparse.ArgumentTypeError(f"{v:g} must be > 0")
+    return v
+
+
+def _system_id(text: str) -> int:
+    v = int(text)
+    if not 1 <= v <= 255:
+        raise argparse.ArgumentTypeError(f"system id {v} outside [1, 255]")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="flightd sim",
+        description="Simulated PX4-like autopilot (SITL-style MAVLink over UDP) flying a fully actuated hexacopter.",
+    )
+    p.add_argument("--scenario", metavar="FILE", help="scenario YAML (default: built-in defaults)")
+    p.add_argument("--speed", type=_speed, default=1.0, help="sim seconds per wall second; 0 = unpaced (1)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind and stream to (127.0.0.1)")
+    p.add_argument("--offboard-port", type=_remote_port, default=14540, help="offboard API port to stream to")
+    p.add_argument(
+        "--offboard-bind-port", type=_port, default=14580, help="offboard link local port (0: any)"
+    )
+    p.add_argument("--gcs-port", type=_remote_port, default=14550, help="ground station port to stream to")
+    p.add_argument(
+        "--gcs-bind-port", type=_port, default=18570, help="ground station link local port (0: any)"
+    )
+    p.add_argument("--system-id", type=_system_id, default=1, help="MAVLink system id (1)")
+    p.add_argument("--truth-log", metavar="FILE", help="write the true state as JSON lines at 20 Hz sim time")
+    p.add_argument("--duration", type=_positive, default=None, metavar="S", help="exit after S sim seconds")
+    p.add_argument("--profile", metavar="P", help="flightd profile (accepted for symmetry; not used yet)")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging(args.log_level, component="flightd.sim")
+    try:
+        scenario = load_scenario(args.scenario)
+    except ConfigError as e:
+        log.error("bad scenario", error=str(e))
+        print(f"flightd sim: {e}", file=sys.stderr)
+        return 2
+    if args.seed is not None and not 0 <= args.seed < 2**32:
+        print(f"flightd sim: --seed {args.seed} outside [0, 2^32)", file=sys.stderr)
+        return 2
+    if args.profile:
+        log.info("profile ignored by the simulator", profile=args.profile)
+    truth: TextIO | None = None
+    if args.truth_log:
+        try:
+            truth = open(args.truth_log, "w", encoding="utf-8")  # noqa: SIM115  (closed in finally)
+        except OSError as e:
+            print(f"flightd sim: cannot write truth log {args.truth_log}: {e.strerror}", file=sys.stderr)
+            return 2
+    try:
+        return asyncio.run(_run(args, scenario, truth))
+    finally:
+        if truth is not None:
+            truth.close()
+
+
+async def _run(args: argparse.Namespace, scenario: Scenario, truth: TextIO | None) -> int:
+    seed = scenario.seed if args.seed is None else args.seed
+    ap = Autopilot(scenario, seed=seed, system_id=args.system_id)
+    links = [
+        LinkSpec(LINK_NAMES[0], args.host, args.offboard_bind_port, args.offboard_port),
+        LinkSpec(LINK_NAMES[1], args.host, args.gcs_bind_port, args.gcs_port),
+    ]
+    server = SimServer(ap, links, speed=args.speed, truth_log=truth, duration_s=args.duration)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError):  # not on every platform
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        await server.start()
+    except OSError as e:
+        log.error("cannot bind sim sockets", error=str(e))
+        await server.close()
+        return 1
+    bound = server.bound_ports()
+    log.info(
+        "sim ready",
+        scenario=scenario.name,
+        seed=seed,
+        speed=args.speed,
+        system_id=args.system_id,
+        physics_rate_hz=scenario.vehicle.physics_rate_hz,
+        offboard_bind=f"{args.host}:{bound['offboard']}",
+        offboard_to=f"{args.host}:{args.offboard_port}",
+        gcs_bind=f"{args.host}:{bound['gcs']}",
+        gcs_to=f"{args.host}:{args.gcs_port}",
+    )
+    try:
+        report = await server.run(stop)
+    finally:
+        await server.close()
+    log.info("sim stopped", **report.as_dict(), status=ap.status(), tx=dict(server.tx_counts))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,211 @@
+"""Thin asyncio shell around the simulated autopilot: UDP sockets, pacing, truth log.
+
+Two links, as PX4 SITL has them: the offboard API link (bound 127.0.0.1:14580, streaming to
+127.0.0.1:14540 where MAVSDK / flightd listen) and the ground-station link (bound 18570, streaming
+to 14550). Each socket answers whoever sent to it most recently and streams to the configured port
+until somebody does. Bytes in -> MavCodec.decode -> Autopilot.handle -> encode -> bytes out, with
+one codec (one sequence counter) per link.
+
+Pacing: sim time advances in the vehicle's fixed steps; step k is due at wall time
+t0 + k * dt / speed on the monotonic clock, so sim time never drifts from the wall clock. When
+the loop is late it runs the missing steps back to back (in batches, serving the sockets between
+batches) to catch up; if it falls more than LAG_WARN_S behind it says so once. speed = 0 runs
+unpaced, as fast as the CPU allows. Timestamps on the wire are sim time (see autopilot.py).
+
+The truth log (JSON lines, TRUE state, see `Autopilot.truth_record`) is written at t = 0 and then
+every TRUTH_PERIOD_US of sim time, and flushed every TRUTH_FLUSH_EVERY lines and at the end.
+This module has no frames of its own: it moves bytes (frames are documented in autopilot.py).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import functools
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+from flightd.link.codec import MavCodec, MAVLinkMessage
+from flightd.link.transport import UdpTransport
+from flightd.link.url import LinkUrl, Scheme
+from flightd.log import get_logger
+from flightd.sim.autopilot import LINK_NAMES, Autopilot, Out
+
+log = get_logger("flightd.sim.server")
+
+MAX_BATCH_STEPS = 100  # steps run back to back before the sockets are served again
+LAG_WARN_S = 0.5  # wall seconds behind schedule before "cannot keep up" is logged (once)
+TRUTH_PERIOD_US = 50_000  # truth log at 20 Hz of sim time
+TRUTH_FLUSH_EVERY = 20  # lines between flushes (1 s of sim time)
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSpec:
+    """One UDP link: bind host:bind_port, stream to host:remote_port until a peer talks to us."""
+
+    name: str
+    host: str
+    bind_port: int
+    remote_port: int
+
+
+@dataclass(frozen=True, slots=True)
+class SimReport:
+    steps: int
+    sim_s: float
+    wall_s: float
+    busy_s: float  # wall time spent stepping, building and sending
+    max_lag_s: float  # worst wall-clock lateness of a step
+    fell_behind: bool
+
+    @property
+    def steps_per_s(self) -> float:
+        """Achieved steps per wall second."""
+        return self.steps / self.wall_s if self.wall_s > 0 else 0.0
+
+    @property
+    def capacity_steps_per_s(self) -> float:
+        """Steps per second of busy time: what the machine could do unpaced."""
+        return self.steps / self.busy_s if self.busy_s > 0 else 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "steps": self.steps,
+            "sim_s": round(self.sim_s, 3),
+            "wall_s": round(self.wall_s, 3),
+            "achieved_speed": round(self.sim_s / self.wall_s, 3) if self.wall_s > 0 else 0.0,
+            "steps_per_s": round(self.steps_per_s, 1),
+            "capacity_steps_per_s": round(self.capacity_steps_per_s, 1),
+            "max_lag_s": round(self.max_lag_s, 4),
+            "fell_behind": self.fell_behind,
+        }
+
+
+class SimServer:
+    """Runs one Autopilot on its links until stopped or `duration_s` of sim time has passed."""
+
+    def __init__(
+        self,
+        autopilot: Autopilot,
+        links: Sequence[LinkSpec],
+        *,
+        speed: float = 1.0,
+        truth_log: TextIO | None = None,
+        duration_s: float | None = None,
+    ) -> None:
+        if len(links) != len(LINK_NAMES):
+            raise ValueError(f"expected {len(LINK_NAMES)} links ({', '.join(LINK_NAMES)}), got {len(links)}")
+        if speed < 0:
+            raise ValueError(f"speed must be >= 0 (0 = unpaced), is {speed}")
+        self.ap = autopilot
+        self.links = list(links)
+        self.speed = speed
+        self.truth_log = truth_log
+        self.duration_s = duration_s
+        self.codecs = [MavCodec(autopilot.system_id, autopilot.component_id) for _ in links]
+        self.transports: list[UdpTransport] = []
+        self.tx_counts: collections.Counter[str] = collections.Counter()
+        self._truth_next_us = 0
+        self._truth_lines = 0
+
+    async def start(self) -> None:
+        for i, spec in enumerate(self.links):
+            url = LinkUrl(Scheme.UDPIN, host=spec.host, port=spec.bind_port)
+            tr = UdpTransport(url, functools.partial(self._on_bytes, i))
+            await tr.start()
+            tr.peer = (spec.host, spec.remote_port)  # stream here until someone sends to us
+            self.transports.append(tr)
+
+    def bound_ports(self) -> dict[str, int]:
+        return {spec.name: tr.local_address[1] for spec, tr in zip(self.links, self.transports, strict=True)}
+
+    async def close(self) -> None:
+        for tr in self.transports:
+            await tr.close()
+        if self.truth_log is not None:
+            self.truth_log.flush()
+
+    # --- bytes in / out -------------------------------------------------------------------------
+
+    def _on_bytes(self, link: int, data: bytes, _addr: object = None) -> None:
+        for msg in self.codecs[link].decode(data, datagram=True):
+            self._send(self.ap.handle(msg, link))
+
+    def _send(self, outs: list[Out]) -> None:
+        for link, msg in outs:
+            if link is None:
+                for i in range(len(self.transports)):
+                    self._send_one(i, msg)
+            else:
+                self._send_one(link, msg)
+
+    def _send_one(self, link: int, msg: MAVLinkMessage) -> None:
+        self.transports[link].send(self.codecs[link].encode(msg))
+        self.tx_counts[msg.get_type()] += 1
+
+    # --- stepping ---------------------------------------------------------------------------------
+
+    def _done(self) -> bool:
+        return self.duration_s is not None and self.ap.t_s >= self.duration_s - 1e-9
+
+    def _step(self) -> None:
+        self._send(self.ap.step())
+        if self.truth_log is not None and self.ap.t_us >= self._truth_next_us:
+            self._write_truth()
+
+    def _write_truth(self) -> None:
+        assert self.truth_log is not None
+        self._truth_next_us += TRUTH_PERIOD_US
+        self.truth_log.write(json.dumps(self.ap.truth_record()) + "\n")
+        self._truth_lines += 1
+        if self._truth_lines % TRUTH_FLUSH_EVERY == 0:
+            self.truth_log.flush()
+
+    async def run(self, stop: asyncio.Event) -> SimReport:
+        dt_s = self.ap.dt_s
+        speed = self.speed
+        wall_per_step_s = dt_s / speed if speed > 0 else 0.0
+        t0 = time.monotonic()
+        done = 0
+        busy_s = 0.0
+        max_lag_s = 0.0
+        warned = False
+        if self.truth_log is not None and self._truth_lines == 0:
+            self._truth_next_us = self.ap.t_us
+            self._write_truth()  # the state at the start, t = 0
+        while not stop.is_set() and not self._done():
+            now = time.monotonic()
+            if speed > 0:
+                due = int((now - t0) / wall_per_step_s) - done
+                lag_s = max(0.0, due - 1) * wall_per_step_s
+                max_lag_s = max(max_lag_s, lag_s)
+                if lag_s > LAG_WARN_S and not warned:
+                    warned = True
+                    log.warning(
+                        "sim cannot keep up with the requested speed",
+                        speed=speed,
+                        behind_s=round(lag_s, 3),
+                        sim_s=round(self.ap.t_s, 3),
+                    )
+                n = min(max(due, 0), MAX_BATCH_STEPS)
+            else:
+                n = MAX_BATCH_STEPS
+            b0 = time.perf_counter()
+            for _ in range(n):
+                self._step()
+                done += 1
+                if self._done():
+                    break
+            busy_s += time.perf_counter() - b0
+            if speed > 0:
+                delay_s = t0 + (done + 1) * wall_per_step_s - time.monotonic()
+                await asyncio.sleep(max(0.0, delay_s))
+            else:
+                await asyncio.sleep(0)  # serve the sockets between batches
+        wall_s = time.monotonic() - t0
+        if self.truth_log is not None:
+            self.truth_log.flush()
+        return SimReport(done, self.ap.t_s, wall_s, busy_s, max_lag_s, warned)

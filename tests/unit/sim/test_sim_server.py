@@ -1,0 +1,165 @@
+"""The asyncio shell on loopback: streaming to the default peer, following the last sender, pacing,
+--duration, the truth log and the command line's exit codes. Binds 127.0.0.1 ephemeral ports only."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from flightd.link.codec import MavCodec, MAVLinkMessage, mavlink
+from flightd.sim.autopilot import Autopilot
+from flightd.sim.main import main
+from flightd.sim.scenario import Scenario
+from flightd.sim.server import LinkSpec, SimServer
+
+RECV_TIMEOUT_S = 3.0  # generous: the sim streams HEARTBEAT at 1 Hz of sim time and runs at >= 1x
+
+
+class Peer(asyncio.DatagramProtocol):
+    """A UDP endpoint on 127.0.0.1 that decodes what it hears."""
+
+    def __init__(self) -> None:
+        self.codec = MavCodec(245, 190)
+        self.msgs: asyncio.Queue[tuple[MAVLinkMessage, Any]] = asyncio.Queue()
+        self.transport: asyncio.DatagramTransport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        for m in self.codec.decode(data, datagram=True):
+            self.msgs.put_nowait((m, addr))
+
+    @property
+    def port(self) -> int:
+        assert self.transport is not None
+        return int(self.transport.get_extra_info("sockname")[1])
+
+    def send(self, msg: MAVLinkMessage, addr: tuple[str, int]) -> None:
+        assert self.transport is not None
+        self.transport.sendto(self.codec.encode(msg), addr)
+
+    async def wait_for(self, mtype: str, timeout_s: float = RECV_TIMEOUT_S) -> tuple[MAVLinkMessage, Any]:
+        async with asyncio.timeout(timeout_s):
+            while True:
+                m, addr = await self.msgs.get()
+                if m.get_type() == mtype:
+                    return m, addr
+
+
+async def open_peer() -> Peer:
+    loop = asyncio.get_running_loop()
+    _, proto = await loop.create_datagram_endpoint(Peer, local_addr=("127.0.0.1", 0))
+    return proto
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def test_streams_to_default_peer_then_follows_last_sender() -> None:
+    # Given a sim streaming to a default peer on each link
+    off_default, gcs_default, other = await open_peer(), await open_peer(), await open_peer()
+    ap = Autopilot(Scenario(), seed=1)
+    server = SimServer(
+        ap,
+        [
+            LinkSpec("offboard", "127.0.0.1", 0, off_default.port),
+            LinkSpec("gcs", "127.0.0.1", 0, gcs_default.port),
+        ],
+        speed=4.0,
+    )
+    await server.start()
+    stop = asyncio.Event()
+    task = asyncio.create_task(server.run(stop))
+    try:
+        sim_off = ("127.0.0.1", server.bound_ports()["offboard"])
+        # Then both default peers hear HEARTBEATs from the bound sockets
+        hb, addr = await off_default.wait_for("HEARTBEAT")
+        assert addr == sim_off and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
+        await gcs_default.wait_for("HEARTBEAT")
+        # When another endpoint sends a TIMESYNC request to the offboard socket
+        other.send(mavlink.MAVLink_timesync_message(0, 42), sim_off)
+        reply, _ = await other.wait_for("TIMESYNC")
+        assert reply.ts1 == 42 and reply.tc1 > 0
+        # Then the offboard link answers and streams to it from now on
+        await other.wait_for("HEARTBEAT")
+        await other.wait_for("ATTITUDE_QUATERNION")
+    finally:
+        stop.set()
+        report = await asyncio.wait_for(task, RECV_TIMEOUT_S)
+        await server.close()
+    assert report.steps > 0
+
+
+async def test_duration_unpaced_and_truth_log(tmp_path: Path) -> None:
+    ap = Autopilot(Scenario(), seed=1)
+    path = tmp_path / "truth.jsonl"
+    with path.open("w") as f:
+        server = SimServer(
+            ap,
+            [
+                LinkSpec("offboard", "127.0.0.1", 0, free_udp_port()),
+                LinkSpec("gcs", "127.0.0.1", 0, free_udp_port()),
+            ],
+            speed=0.0,
+            truth_log=f,
+            duration_s=3.0,
+        )
+        await server.start()
+        report = await asyncio.wait_for(server.run(asyncio.Event()), 30.0)
+        await server.close()
+    assert report.sim_s == pytest.approx(3.0)
+    assert report.steps == 600
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    assert len(lines) == 61  # 20 Hz of sim time, t = 0 .. 3 s
+    assert [x["t_s"] for x in lines[:3]] == [0.0, 0.05, 0.1]
+    assert set(lines[-1]) >= {"t_s", "p_ned_m", "v_ned_mps", "q_wxyz", "mode", "armed", "servo_angle_rad"}
+    assert lines[-1]["mode"] == "AUTO.LOITER" and lines[-1]["armed"] is False
+
+
+async def test_pacing_follows_the_wall_clock_times_speed() -> None:
+    ap = Autopilot(Scenario(), seed=1)
+    server = SimServer(
+        ap,
+        [
+            LinkSpec("offboard", "127.0.0.1", 0, free_udp_port()),
+            LinkSpec("gcs", "127.0.0.1", 0, free_udp_port()),
+        ],
+        speed=4.0,
+        duration_s=2.0,
+    )
+    await server.start()
+    t0 = time.monotonic()
+    report = await asyncio.wait_for(server.run(asyncio.Event()), 10.0)
+    wall_s = time.monotonic() - t0
+    await server.close()
+    assert report.sim_s == pytest.approx(2.0)
+    assert 0.45 <= wall_s <= 1.5  # 2 s of sim at 4x = 0.5 s; slack for a loaded CI machine
+    assert report.capacity_steps_per_s > 1000  # at least 5x real time at 200 Hz physics
+
+
+def test_main_rejects_a_bad_scenario(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("vehicle:\n  mass_kg: -1\n")
+    assert main(["--scenario", str(bad)]) == 2
+    assert "vehicle.mass_kg = -1" in capsys.readouterr().err
+
+
+def test_main_runs_for_duration_and_writes_truth(tmp_path: Path) -> None:
+    truth = tmp_path / "t.jsonl"
+    args = [
+        "--speed", "0", "--duration", "1", "--seed", "3", "--truth-log", str(truth),
+        "--offboard-port", str(free_udp_port()), "--offboard-bind-port", "0",
+        "--gcs-port", str(free_udp_port()), "--gcs-bind-port", "0", "--log-level", "warning",
+    ]  # fmt: skip
+    assert main(args) == 0
+    assert len(truth.read_text().splitlines()) == 21
