@@ -86,6 +86,7 @@ def core_config(profile: Profile) -> CoreConfig:
         request_retry_s=c.request_retry_s,
         auto_engage=c.auto_engage,
         max_offset_m=c.limits.max_offset_m,
+        ref_accel_mps2=c.ref_accel_mps2,
     )
 
 

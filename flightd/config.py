@@ -103,6 +103,14 @@ class ControlSection:
     offboard_entry_s: float = param(0.5, "s", 0.1, 10.0, "setpoints streamed before asking for offboard")
     request_retry_s: float = param(1.0, "s", 0.2, 10.0, "arm / mode requests repeated this often")
     auto_engage: bool = param(False, doc="arm, enter offboard and start the plan without an operator")
+    ref_accel_mps2: float = param(
+        0.8,
+        "m/s^2",
+        0.05,
+        10.0,
+        "plan reference speeds up and brakes at this rate (no overshoot at stops)",
+        tunable=True,
+    )
     gains: GainsSection = section(GainsSection)
     limits: LimitsSection = section(LimitsSection)
     plan: list[StepSection] = param([], doc="scripted steps (takeoff / hold / move / land) run once engaged")

@@ -84,7 +84,7 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
         rc_sim = await sim.stop()
     truth = read_truth(truth_path)
     steps = daemon.find("plan step")
-    result.update(evaluate(truth, steps))
+    result.update(evaluate(truth, steps, gcs.estimate))
     result["wall_s"] = round(time.monotonic() - t0, 1)
     result["daemon_exit"] = rc_daemon
     result["sim_exit"] = rc_sim
@@ -102,8 +102,14 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
     return result
 
 
-def evaluate(truth: list[dict[str, Any]], steps: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per hold step: true deviation from the hold point, after HOLD_SETTLE_S."""
+def evaluate(
+    truth: list[dict[str, Any]],
+    steps: list[dict[str, Any]],
+    estimate: list[tuple[float, tuple[float, float, float]]] | None = None,
+) -> dict[str, Any]:
+    """Per hold step, after HOLD_SETTLE_S: the true vehicle's distance from the hold point (what
+    matters), and the autopilot estimate's distance (what the controller sees; the difference is the
+    estimator's drift)."""
     holds: list[dict[str, Any]] = []
     for i, s in enumerate(steps):
         if not str(s.get("name", "")).startswith("hold"):
@@ -112,9 +118,11 @@ def evaluate(truth: list[dict[str, Any]], steps: list[dict[str, Any]]) -> dict[s
         t_end = float(steps[i + 1]["t_s"]) if i + 1 < len(steps) else t_start
         ref = s["ref_p_ned_m"]
         errs = [math.dist(r["p_ned_m"], ref) for r in truth if t_start <= r["t_s"] <= t_end]
+        est = [math.dist(p, ref) for t, p in (estimate or []) if t_start <= t <= t_end]
         if errs:
             holds.append(
                 {
+                    "est_mean_error_m": round(statistics.fmean(est), 4) if est else None,
                     "step": s["name"],
                     "index": s["index"],
                     "ref_p_ned_m": ref,
@@ -199,10 +207,15 @@ def print_summary(res: dict[str, Any]) -> None:
         f"run seed={res['seed']}  success={res['success']}  wall={res['wall_s']}s"
         + (f"  reason: {res['reason']}" if res.get("reason") else "")
     )
-    print(f"  {'hold step':<12} {'hold point NED [m]':<26} {'mean err [m]':>12} {'max err [m]':>12}")
+    print(
+        f"  {'hold step':<12} {'hold point NED [m]':<24} {'true mean [m]':>13} {'true max [m]':>12} "
+        f"{'estimate mean [m]':>17}"
+    )
     for h in res.get("holds", []):
         ref = ", ".join(f"{c:+.2f}" for c in h["ref_p_ned_m"])
-        print(f"  {h['step']:<12} {ref:<26} {h['mean_error_m']:>12.3f} {h['max_error_m']:>12.3f}")
+        est = h.get("est_mean_error_m")
+        est_s = f"{est:>17.3f}" if est is not None else f"{'-':>17}"
+        print(f"  {h['step']:<12} {ref:<24} {h['mean_error_m']:>13.3f} {h['max_error_m']:>12.3f} {est_s}")
     print(
         f"  final position {res.get('final_p_ned_m')}  landed & disarmed: {res.get('landed_disarmed')}"
         f"  flight time {res.get('flight_time_s')} s"

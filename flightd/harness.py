@@ -180,6 +180,7 @@ class GcsObserver:
         self.armed = False
         self.p_ned_m: tuple[float, float, float] | None = None
         self.history: list[VehicleView] = []
+        self.estimate: list[tuple[float, tuple[float, float, float]]] = []  # (sim t_s, reported p_ned_m)
         self.statustext: list[str] = []
         self.heartbeats = 0
         self.servo_pwm: dict[int, int] = {}
@@ -209,6 +210,7 @@ class GcsObserver:
                 self.history.append(VehicleView(time.monotonic(), self.mode, self.armed, self.p_ned_m))
             elif t == "LOCAL_POSITION_NED":
                 self.p_ned_m = (float(m.x), float(m.y), float(m.z))
+                self.estimate.append((m.time_boot_ms * 1e-3, self.p_ned_m))
             elif t == "STATUSTEXT":
                 txt = m.text.decode(errors="replace") if isinstance(m.text, bytes) else str(m.text)
                 self.statustext.append(txt)

@@ -54,6 +54,7 @@ class CoreConfig:
     request_retry_s: float
     auto_engage: bool
     max_offset_m: float
+    ref_accel_mps2: float = 0.8
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,7 +115,9 @@ class ControlCore:
             self.hold_p = odom.p_ned_m
         return self._set(ControlMode.HOLD, reason)
 
-    def _pd(self, t_s: float, odom: Odometry, p_ref: Vec3, v_ref: Vec3, yaw: float, why: str) -> Setpoint:
+    def _pd(
+        self, t_s: float, odom: Odometry, p_ref: Vec3, v_ref: Vec3, yaw: float, why: str, a_ref: Vec3 = ZERO3
+    ) -> Setpoint:
         c = self.cfg
         e_p = (p_ref[0] - odom.p_ned_m[0], p_ref[1] - odom.p_ned_m[1], p_ref[2] - odom.p_ned_m[2])
         q = quat_from_yaw(yaw)
@@ -126,7 +129,8 @@ class ControlCore:
             )
             return Setpoint(t_s, SetpointKind.VELOCITY, ZERO3, v, p_ref, yaw, q, why)
         e_v = (v_ref[0] - odom.v_ned_mps[0], v_ref[1] - odom.v_ned_mps[1], v_ref[2] - odom.v_ned_mps[2])
-        a = tuple(c.kp_pos * e_p[i] + c.kd_vel * e_v[i] for i in range(3))
+        # a = a_ref + kp (p_ref - p) + kd (v_ref - v)
+        a = tuple(a_ref[i] + c.kp_pos * e_p[i] + c.kd_vel * e_v[i] for i in range(3))
         return Setpoint(t_s, SetpointKind.ACCELERATION, a, v_ref, p_ref, yaw, q, why)  # type: ignore[arg-type]
 
     @staticmethod
@@ -173,7 +177,7 @@ class ControlCore:
                 self._entering_since = t_s
             if offboard and armed:
                 if self.runner is None:
-                    self.runner = PlanRunner(self.plan_steps, self.hold_p)
+                    self.runner = PlanRunner(self.plan_steps, self.hold_p, self.cfg.ref_accel_mps2)
                 else:
                     self.runner.restart_from(self.hold_p)
                 changed |= self._set(ControlMode.ACTIVE, "offboard active, plan running")
@@ -201,7 +205,9 @@ class ControlCore:
                 self.hold_p = ref.p_ned_m
                 changed |= self._set(ControlMode.DONE, "plan finished, holding")
             else:
-                sp = self._pd(t_s, fresh, ref.p_ned_m, ref.v_ned_mps, self.hold_yaw, ref.step_name)
+                sp = self._pd(
+                    t_s, fresh, ref.p_ned_m, ref.v_ned_mps, self.hold_yaw, ref.step_name, ref.a_ned_mps2
+                )
         if sp is None and self.mode in (
             ControlMode.ENTERING,
             ControlMode.ACTIVE,

@@ -1,8 +1,10 @@
 """A scripted plan (takeoff / hold / move / land) turned into a moving position reference (pure).
 
-The reference slides toward each step's goal at the step's speed, so a 1 m move is a ramp the
-controller can follow rather than a step; a step is done when the reference has arrived and the
-vehicle is within the step's tolerance (or, for hold, when its time is up).
+The reference travels toward each step's goal on a trapezoidal speed profile: it speeds up and
+slows down at `accel_mps2` and cruises at the step's speed, v = min(v + a dt, v_max, ~sqrt(2 a s))
+with s the distance left. Position, velocity and acceleration of the reference are all returned,
+so the controller gets feed-forward and a 1 m move arrives without overshoot. A step is done when
+the reference has arrived and the vehicle is within the step's tolerance (hold: when its time is up).
 """
 
 from __future__ import annotations
@@ -40,16 +42,19 @@ class Reference:
     v_ned_mps: Vec3
     step_index: int
     step_name: str
+    a_ned_mps2: Vec3 = ZERO3
     finished: bool = False
     land: bool = False  # the plan asks the autopilot to land
     failed: str = ""  # a step timed out: why
 
 
 class PlanRunner:
-    def __init__(self, steps: list[PlanStep], start_p_ned_m: Vec3) -> None:
+    def __init__(self, steps: list[PlanStep], start_p_ned_m: Vec3, accel_mps2: float = 0.8) -> None:
         self.steps = steps
         self.index = 0
         self.ref_p = start_p_ned_m
+        self.accel_mps2 = accel_mps2
+        self._speed = 0.0  # reference speed along the current leg
         self._goal: Vec3 | None = None
         self._step_t0: float | None = None
 
@@ -58,6 +63,7 @@ class PlanRunner:
         self.ref_p = p_ned_m
         self._step_t0 = None
         self._goal = None
+        self._speed = 0.0
 
     def shift(self, offset_ned_m: Vec3) -> None:
         self.ref_p = _add(self.ref_p, offset_ned_m)
@@ -81,7 +87,7 @@ class PlanRunner:
                     continue
                 return Reference(self.ref_p, ZERO3, self.index, step.name)
             assert self._goal is not None
-            v = self._advance(self._goal, step.speed_mps, dt_s)
+            v, a = self._advance(self._goal, step.speed_mps, dt_s)
             arrived = self.ref_p == self._goal and math.dist(p_ned_m, self._goal) <= step.tolerance_m
             if arrived:
                 self._next()
@@ -94,7 +100,7 @@ class PlanRunner:
                     step.name,
                     failed=f"{step.name} not reached within {step.timeout_s:g}s",
                 )
-            return Reference(self.ref_p, v, self.index, step.name)
+            return Reference(self.ref_p, v, self.index, step.name, a)
 
     def _goal_of(self, step: PlanStep) -> Vec3:
         if step.action == "takeoff":
@@ -103,22 +109,32 @@ class PlanRunner:
             return _add(self.ref_p, step.offset_ned_m)
         return self.ref_p
 
-    def _advance(self, goal: Vec3, speed_mps: float, dt_s: float) -> Vec3:
+    def _advance(self, goal: Vec3, speed_mps: float, dt_s: float) -> tuple[Vec3, Vec3]:
         d = (goal[0] - self.ref_p[0], goal[1] - self.ref_p[1], goal[2] - self.ref_p[2])
         dist = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
-        stepd = speed_mps * max(0.0, dt_s)
-        if dist <= stepd or dist == 0.0:
+        dt = max(0.0, dt_s)
+        a_max = self.accel_mps2
+        # v = min(v + a dt, v_max, v_brake): accelerate, cruise, and brake to arrive at rest, where
+        # v_brake solves v = sqrt(2 a (s - v dt)) so that the braking holds in discrete time too.
+        v_brake = -a_max * dt + math.sqrt((a_max * dt) ** 2 + 2.0 * a_max * dist)
+        speed = min(self._speed + a_max * dt, speed_mps, v_brake)
+        stepd = speed * dt
+        if dist == 0.0 or dist <= stepd or (speed < 1e-6 and dist < 1e-6):
             self.ref_p = goal
-            return ZERO3
+            self._speed = 0.0
+            return ZERO3, ZERO3
         u = (d[0] / dist, d[1] / dist, d[2] / dist)
+        acc = (speed - self._speed) / dt if dt > 0 else 0.0
+        self._speed = speed
         self.ref_p = (
             self.ref_p[0] + u[0] * stepd,
             self.ref_p[1] + u[1] * stepd,
             self.ref_p[2] + u[2] * stepd,
         )
-        return (u[0] * speed_mps, u[1] * speed_mps, u[2] * speed_mps)
+        return (u[0] * speed, u[1] * speed, u[2] * speed), (u[0] * acc, u[1] * acc, u[2] * acc)
 
     def _next(self) -> None:
+        self._speed = 0.0
         self.index += 1
         self._step_t0 = None
         self._goal = None

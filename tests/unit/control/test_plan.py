@@ -37,8 +37,8 @@ def test_takeoff_hold_move_land_sequence():
     # Then it ends asking to land, at 1 m north and 1.5 m up
     assert last.land and last.finished
     assert math.dist(last.p_ned_m, (1.0, 0.0, -1.5)) < 1e-9
-    # and took about 3 s climb + 2 s hold + 2 s move
-    assert 6.9 < t_end < 7.3
+    # and took the trapezoid's time: (1.5 m climb: 3.625 s) + 2 s hold + (1 m move: 2.625 s) at 0.8 m/s^2
+    assert 8.1 < t_end < 8.4
     # and the reference never moved faster than the step speed
     for (ta, ra), (tb, rb) in itertools.pairwise(refs):
         assert math.dist(ra.p_ned_m, rb.p_ned_m) <= 0.5 * (tb - ta) + 1e-9
@@ -58,3 +58,14 @@ def test_shift_moves_reference_and_goal():
     runner.shift((0.0, 2.0, 0.0))
     refs = run_until(runner, 10.0)
     assert math.dist(refs[-1][1].p_ned_m, (1.0, 2.0, 0.0)) < 1e-9
+
+
+def test_reference_respects_speed_and_acceleration_and_arrives_at_rest():
+    runner = PlanRunner(
+        [PlanStep("move", offset_ned_m=(2.0, 1.0, -0.5), speed_mps=0.7)], (0.0, 0.0, 0.0), accel_mps2=0.5
+    )
+    refs = run_until(runner, 30.0, dt=0.01)
+    speeds = [math.sqrt(sum(c * c for c in r.v_ned_mps)) for _, r in refs]
+    assert max(speeds) <= 0.7 + 1e-9
+    assert all(abs(b - a) <= 0.5 * 0.01 + 1e-9 for a, b in itertools.pairwise(speeds))
+    assert refs[-1][1].finished and speeds[-2] < 0.05  # braked before the goal
