@@ -10,8 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from flightd.geometry import quat_normalize, quat_rotate
-from flightd.msgs import ZERO3, Quat, Setpoint, SetpointKind, Vec3
+from flightd.geometry import limit_tilt, quat_normalize, quat_rotate
+from flightd.msgs import ZERO3, Setpoint, SetpointKind, Vec3
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,32 +38,6 @@ def clamp_norm(v: Vec3, max_norm: float) -> Vec3:
 
 def _finite(v: tuple[float, ...]) -> bool:
     return all(math.isfinite(c) for c in v)
-
-
-def limit_tilt(q: Quat, max_tilt_rad: float) -> Quat:
-    """Reduce the tilt of q (angle between body z and world z) to at most max_tilt_rad, keeping yaw."""
-    zb = quat_rotate(q, (0.0, 0.0, 1.0))
-    tilt = math.acos(max(-1.0, min(1.0, zb[2])))
-    if tilt <= max_tilt_rad:
-        return q
-    # Rotate back about the horizontal axis (z_world x z_body) by the excess angle.
-    ax = (zb[1], -zb[0], 0.0)  # z_body x z_world, un-normalised: rotating about it tilts back
-    n = math.hypot(ax[0], ax[1])
-    if n < 1e-9:  # upside down: every horizontal axis is as good; take world x
-        ax, n = (1.0, 0.0, 0.0), 1.0
-    excess = tilt - max_tilt_rad
-    s = math.sin(0.5 * excess) / n
-    r = (math.cos(0.5 * excess), ax[0] * s, ax[1] * s, 0.0)
-    # r (world frame) applied after q
-    w1, x1, y1, z1 = r
-    w2, x2, y2, z2 = q
-    out = (
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    )
-    return quat_normalize(out)
 
 
 def enforce(sp: Setpoint, limits: Limits, fallback_p_ned_m: Vec3 = ZERO3) -> tuple[Setpoint, str]:
