@@ -64,17 +64,17 @@ class DetectorCore(Protocol):
     def find(self, image: Any) -> tuple[Detection2D, ...]: ...
 
 
-@dataclass(frozen=True)
-class DetectorConfig:
-    type: str = param("blob", doc="which detector runs", choices=("blob", "onnx"))
-    blob: BlobConfig = section(BlobConfig, "OpenCV SimpleBlobDetector (thesis Table A.1)")
-    onnx: YoloConfig = section(YoloConfig, "ONNX YOLOv8 / YOLO11 detect export through onnxruntime")
-
-
 DETECTOR_TYPES: dict[str, Callable[[DetectorConfig], DetectorCore]] = {
     "blob": lambda c: BlobDetector(c.blob),
     "onnx": lambda c: YoloDetector(c.onnx),
 }
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    type: str = param("blob", doc="which detector runs", choices=tuple(DETECTOR_TYPES))
+    blob: BlobConfig = section(BlobConfig, "OpenCV SimpleBlobDetector (thesis Table A.1)")
+    onnx: YoloConfig = section(YoloConfig, "ONNX YOLOv8 / YOLO11 detect export through onnxruntime")
 
 
 class MeteredDetector:
@@ -143,7 +143,8 @@ class MeteredDetector:
 
 def _log_now(count: int) -> bool:
     """Log the 1st, 10th, 100th, ... occurrence: loud at first, never a log flood at 10 Hz."""
-    return count >= 1 and 10 ** int(np.log10(count)) == count
+    digits = str(count)
+    return digits[0] == "1" and digits[1:] == "0" * (len(digits) - 1)
 
 
 def make_detector(

@@ -11,9 +11,9 @@ import time
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from flightd.harness import REPO_ROOT, free_udp_port  # noqa: E402
+from flightd.harness import REPO_ROOT, free_udp_port
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(90)]
 
