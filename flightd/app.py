@@ -26,6 +26,7 @@ from flightd.link.flavours import ServoMapping
 from flightd.link.signing import SigningConfig, UnsignedPolicy, load_key
 from flightd.log import get_logger
 from flightd.msgs import SetpointKind
+from flightd.notify import LoopWatchdog, SystemdNotifier
 
 log = get_logger("flightd.app")
 
@@ -106,17 +107,44 @@ class App:
     clock: LinkClock
     link: MavlinkConnection
     control: ControlTask
+    notifier: SystemdNotifier
+
+    async def _wait_autopilot(self) -> bool:
+        try:
+            await self.link.wait_heartbeat(self.profile.autopilot.connect_timeout_s)
+        except TimeoutError:
+            return False
+        return True
+
+    async def _service_loop(self) -> None:
+        """systemd: STATUS on every control-state change, WATCHDOG=1 only while the loop steps."""
+        gate = LoopWatchdog()
+        period_s = self.notifier.watchdog_s / 2 if self.notifier.watchdog_s else 1.0
+        last_status = ""
+        while True:
+            # Wall-clock period: the watchdog is systemd's, not the autopilot's.
+            await asyncio.sleep(period_s)
+            if self.notifier.watchdog_s and gate.should_feed(self.control.steps):
+                self.notifier.watchdog()
+            st = self.control.status()
+            text = f"{st['mode']}: {st['reason']} (link {'up' if self.link.connected else 'down'})"
+            if text != last_status:
+                self.notifier.status(text)
+                last_status = text
 
     async def run(self, shutdown_trigger: Callable[[], Awaitable[object]]) -> None:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         await self.link.start()
+        self.notifier.ready(f"waiting for autopilot on {self.profile.autopilot.url}")
         try:
             async with asyncio.TaskGroup() as tg:
                 control = tg.create_task(self.control.run(), name="control loop")
+                service = tg.create_task(self._service_loop(), name="systemd notify")
                 stopper = tg.create_task(shutdown_trigger(), name="shutdown trigger")  # type: ignore[arg-type]
-                try:
-                    await self.link.wait_heartbeat(self.profile.autopilot.connect_timeout_s)
-                except TimeoutError:
+                # SIGTERM must work while we still wait for the autopilot, too.
+                heard = tg.create_task(self._wait_autopilot(), name="wait for autopilot")
+                await asyncio.wait({heard, stopper}, return_when=asyncio.FIRST_COMPLETED)
+                if heard.done() and not heard.result():
                     log.error(
                         "no autopilot heartbeat",
                         url=self.profile.autopilot.url,
@@ -124,11 +152,15 @@ class App:
                     )
                     control.cancel()
                     stopper.cancel()
-                    raise
+                    service.cancel()
+                    raise TimeoutError("no autopilot heartbeat")
+                heard.cancel()
                 await stopper
                 log.info("shutting down: holding first")
+                self.notifier.stopping()
                 await self.control.shutdown_hold()
                 control.cancel()
+                service.cancel()
         finally:
             with contextlib.suppress(Exception):
                 await self.link.close()
@@ -150,4 +182,4 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
         odometry_timeout_s=profile.control.odometry_timeout_s,
         servo_angle_rad=servo,
     )
-    return App(profile, bus, clock, link, control)
+    return App(profile, bus, clock, link, control, SystemdNotifier())

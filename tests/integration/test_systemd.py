@@ -1,0 +1,117 @@
+"""The systemd unit verifies, and the daemon speaks the sd_notify protocol (READY, STATUS, WATCHDOG)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from flightd.harness import REPO_ROOT, free_udp_port
+from flightd.notify import LoopWatchdog, SystemdNotifier
+
+UNIT = REPO_ROOT / "systemd" / "flightd.service"
+pytestmark = pytest.mark.timeout(60)
+
+
+def test_unit_has_the_service_contract():
+    text = UNIT.read_text()
+    for directive in (
+        "Type=notify",
+        "WatchdogSec=",
+        "Restart=on-failure",
+        "User=flightd",
+        "NoNewPrivileges=yes",
+        "ProtectSystem=strict",
+        "ProtectHome=yes",
+        "PrivateTmp=yes",
+        "DevicePolicy=closed",
+        "EnvironmentFile=/etc/flightd/flightd.env",
+        "--profile ${FLIGHTD_PROFILE}",
+    ):
+        assert directive in text, directive
+
+
+def test_systemd_analyze_verify_passes(tmp_path):
+    # The shipped unit names the install location; point it at this checkout's entry point to verify it here.
+    analyze = shutil.which("systemd-analyze")
+    assert analyze, "systemd-analyze missing: .ci/run installs Debian's systemd package"
+    flightd_bin = Path(sys.executable).parent / "flightd"
+    assert flightd_bin.exists()
+    unit = tmp_path / "flightd.service"
+    unit.write_text(UNIT.read_text().replace("/opt/flightd/venv/bin/flightd", str(flightd_bin)))
+    r = subprocess.run([analyze, "verify", str(unit)], capture_output=True, text=True, timeout=30)
+    # verify prints problems of *other* units on some hosts; ours must contribute none.
+    ours = [line for line in (r.stdout + r.stderr).splitlines() if "flightd.service" in line]
+    assert r.returncode == 0 and not ours, r.stdout + r.stderr
+
+
+def test_watchdog_gate_feeds_only_while_the_loop_steps():
+    gate = LoopWatchdog()
+    assert gate.should_feed(10)
+    assert gate.should_feed(25)
+    assert not gate.should_feed(25)  # the loop stalled: no ping, systemd restarts the service
+    assert gate.should_feed(26)
+
+
+def test_notifier_is_a_no_op_outside_systemd():
+    n = SystemdNotifier(environ={})
+    assert not n.enabled and not n.ready() and n.watchdog_s is None
+
+
+def test_daemon_sends_ready_status_and_watchdog(tmp_path):
+    sock_path = str(tmp_path / "notify.sock")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(sock_path)
+    srv.settimeout(0.5)
+    env = {**os.environ, "NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "400000", "FLIGHTD_LOG_JSON": "1"}
+    env.pop("WATCHDOG_PID", None)
+    port = free_udp_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "flightd",
+            "run",
+            "--profile",
+            "profiles/sitl.yaml",
+            "--set",
+            f"autopilot.url=udpin:127.0.0.1:{port}",
+            "--set",
+            "autopilot.connect_timeout_s=30",
+        ],
+        cwd=REPO_ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    got: list[str] = []
+    try:
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and sum("WATCHDOG=1" in g for g in got) < 3:
+            try:
+                got.append(srv.recv(4096).decode())
+            except TimeoutError:
+                continue
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=15)
+        while True:
+            try:
+                got.append(srv.recv(4096).decode())
+            except (TimeoutError, OSError):
+                break
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        srv.close()
+    assert any(g.startswith("READY=1") for g in got), got
+    assert sum("WATCHDOG=1" in g for g in got) >= 3, got
+    assert any(g.startswith("STATUS=") and "waiting" in g for g in got), got
+    assert any("STOPPING=1" in g for g in got), got
+    assert proc.returncode == 0
