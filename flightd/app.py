@@ -11,8 +11,9 @@ import asyncio
 import contextlib
 import math
 import sys
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
+from typing import Any
 
 from flightd.bus import Bus
 from flightd.clock import LinkClock
@@ -132,7 +133,7 @@ class App:
                 self.notifier.status(text)
                 last_status = text
 
-    async def run(self, shutdown_trigger: Callable[[], Awaitable[object]]) -> None:
+    async def run(self, shutdown_trigger: Callable[[], Coroutine[Any, Any, object]]) -> None:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         await self.link.start()
         self.notifier.ready(f"waiting for autopilot on {self.profile.autopilot.url}")
@@ -140,7 +141,7 @@ class App:
             async with asyncio.TaskGroup() as tg:
                 control = tg.create_task(self.control.run(), name="control loop")
                 service = tg.create_task(self._service_loop(), name="systemd notify")
-                stopper = tg.create_task(shutdown_trigger(), name="shutdown trigger")  # type: ignore[arg-type]
+                stopper = tg.create_task(shutdown_trigger(), name="shutdown trigger")
                 # SIGTERM must work while we still wait for the autopilot, too.
                 heard = tg.create_task(self._wait_autopilot(), name="wait for autopilot")
                 await asyncio.wait({heard, stopper}, return_when=asyncio.FIRST_COMPLETED)

@@ -62,12 +62,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             (signal.SIGUSR1, OperatorCommandKind.ENGAGE),
             (signal.SIGUSR2, OperatorCommandKind.HOLD),
         ):
-            loop.add_signal_handler(
-                sig,
-                lambda k=kind: app.bus.queue("operator_commands").put(
-                    OperatorCommand(app.clock.now_s(), k, source="signal")
-                ),
-            )
+            loop.add_signal_handler(sig, _queue_command, app, kind)
         try:
             await app.run(shutdown_trigger=stop.wait)
         except TimeoutError:
@@ -80,6 +75,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         if eg.subgroup(TimeoutError) is not None:
             return 3
         raise
+
+
+def _queue_command(app: Any, kind: Any) -> None:
+    from flightd.msgs import OperatorCommand
+
+    app.bus.queue("operator_commands").put(OperatorCommand(app.clock.now_s(), kind, source="signal"))
 
 
 def cmd_check(args: argparse.Namespace) -> int:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import math
 import types
 import typing
@@ -42,15 +43,19 @@ def param(
     """Declare a field with its unit, range and reason. Mutable defaults are copied per instance."""
     meta = {"unit": unit, "min": min, "max": max, "doc": doc, "choices": choices, "tunable": tunable}
     if isinstance(default, list | dict):
-        return dataclasses.field(default_factory=lambda d=default: _copy(d), metadata=meta)
+        return dataclasses.field(default_factory=functools.partial(_copy, default), metadata=meta)
     if dataclasses.is_dataclass(default) and not isinstance(default, type):
-        return dataclasses.field(default_factory=lambda d=default: d, metadata=meta)
+        return dataclasses.field(default_factory=functools.partial(_identity, default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
 
 
 def section(cls: type[T], doc: str = "") -> Any:
     """A nested config section with its own defaults."""
     return dataclasses.field(default_factory=cls, metadata={"doc": doc, "section": True})
+
+
+def _identity(v: Any) -> Any:
+    return v
 
 
 def _copy(v: Any) -> Any:
@@ -129,12 +134,12 @@ def _convert(tp: Any, value: Any, meta: Mapping[str, Any], source: str, path: st
     where = _where(source, path)
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        members = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None:
-            if len(args) != len(typing.get_args(tp)):
+            if len(members) != len(typing.get_args(tp)):
                 return None
             raise ConfigError(f"{where} may not be null")
-        return _convert(args[0], value, meta, source, path)
+        return _convert(members[0], value, meta, source, path)
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, source, path)
     if isinstance(tp, type) and issubclass(tp, enum.Enum):

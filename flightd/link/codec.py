@@ -13,7 +13,7 @@ import hmac
 import os
 import struct
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, TypeAlias
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -26,7 +26,8 @@ from flightd.link.signing import (
     signing_timestamp_now,
 )
 
-MAVLinkMessage = mavlink.MAVLink_message
+# pymavlink messages carry their fields as per-type dynamic attributes: statically they are Any.
+MAVLinkMessage: TypeAlias = Any
 
 
 @dataclass(slots=True)

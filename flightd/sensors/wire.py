@@ -64,7 +64,7 @@ def encode_frame(
     header_len = _HEAD.size + len(shape) + _TAIL.size
     head = _HEAD.pack(MAGIC, header_len, VERSION, int(kind), frame_id, t_s, code, arr.ndim) + shape
     head += _TAIL.pack(len(extra_b), arr.nbytes)
-    return [head, extra_b, memoryview(arr).cast("B")]
+    return [head, extra_b, memoryview(arr).cast("B")]  # type: ignore[arg-type]  # ndarray is a buffer
 
 
 class FrameDecoder:
