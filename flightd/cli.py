@@ -51,7 +51,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
 
     async def main() -> int:
-        from flightd.msgs import OperatorCommand, OperatorCommandKind
+        from flightd.msgs import OperatorCommandKind
 
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()

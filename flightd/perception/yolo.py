@@ -488,9 +488,8 @@ class YoloDetector:
         providers = _provider_list(cfg)
         try:
             self._session = ort.InferenceSession(str(path), _session_options(cfg), providers=providers)
-        except (
-            Exception
-        ) as e:  # ORT raises its own exception types (InvalidProtobuf, Fail, ...) for bad files
+        except Exception as e:
+            # ORT raises its own exception types (InvalidProtobuf, Fail, NoSuchFile, ...) for bad files.
             raise ModelError(f"{path}: onnxruntime cannot load the model: {e}") from None
         used = tuple(self._session.get_providers())
         if used[0] != providers[0][0]:
@@ -561,8 +560,12 @@ class YoloDetector:
             self._run(np.full((input_hw[0], input_hw[1], 3), PAD_GREY, np.uint8))
         if num_classes == 0:
             if probe.ndim != 3 or min(probe.shape[1:]) <= 4:
-                raise ModelError(f"{path}: output shape {probe.shape}, expected 1 x (4 + classes) x N")
-            num_classes = min(probe.shape[1:]) - 4  # the short side holds 4 + C; N anchors is the long one
+                raise ModelError(
+                    f"{path}: output shape {probe.shape}, expected 1 x (4 + classes) x N; "
+                    "without 'names' metadata set onnx.num_classes"
+                )
+            # 4 + C is the shorter side: a real model has far more anchors N than classes.
+            num_classes = min(probe.shape[1:]) - 4
             log.warning("onnx classes inferred from output shape", num_classes=num_classes, shape=probe.shape)
         try:
             layout = output_layout(probe.shape, num_classes)
@@ -595,7 +598,8 @@ class YoloDetector:
             input_hw_px=input_hw,
             dynamic=dynamic,
             layout=layout,
-            classes=self.info.names,
+            num_classes=num_classes,
+            names=self.info.names if num_classes <= 16 else "(see status)",
         )
 
     def _run(self, letterboxed_bgr: NDArray[np.uint8]) -> NDArray[Any]:
