@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -39,6 +39,7 @@ from flightd.msgs import Detection2D
 from flightd.schema import ConfigError, param
 
 _INF_F32 = np.float32(np.inf)
+MAX_CACHED_SCALES = 8  # one OpenCV detector per image-size/downscale combination seen; frames rarely vary
 
 
 def _inclusive_max(x: float) -> float:
@@ -104,7 +105,7 @@ class BlobConfig:
         0.05,
         1.0,
         "run on the image scaled by this factor for speed; limits and hits stay in full-res px; "
-        "holes below ~4 px diameter after scaling are lost",
+        "holes below ~4 px diameter after scaling are lost and more small texture blobs pass",
     )
     roi_px: tuple[int, int, int, int] = param(
         (0, 0, 0, 0),
@@ -147,7 +148,7 @@ class BlobConfig:
 
 def opencv_params(config: BlobConfig, scale: float = 1.0) -> Any:
     """cv2.SimpleBlobDetector_Params for `config` on an image scaled by `scale` (areas x scale², distances x scale)."""
-    p = cv2.SimpleBlobDetector_Params()
+    p = cv2.SimpleBlobDetector_Params()  # type: ignore[attr-defined]
     p.minThreshold = config.threshold_min
     p.maxThreshold = config.threshold_max
     p.thresholdStep = config.threshold_step
@@ -187,7 +188,7 @@ def grey_u8(image: Any) -> NDArray[np.uint8]:
         raise ValueError(f"image is empty, shape {image.shape}")
     if image.ndim == 3:
         # BGR weights of cv2 (ITU-R BT.601); SimpleBlobDetector would convert the same way internally.
-        return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_BGR2GRAY)
+        return cast(NDArray[np.uint8], cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_BGR2GRAY))
     return np.ascontiguousarray(image)
 
 
@@ -217,7 +218,9 @@ class BlobDetector:
         key = round(scale, 6)
         det = self._detectors.get(key)
         if det is None:
-            det = cv2.SimpleBlobDetector_create(opencv_params(self.config, scale))
+            if len(self._detectors) >= MAX_CACHED_SCALES:
+                self._detectors.clear()
+            det = cv2.SimpleBlobDetector_create(opencv_params(self.config, scale))  # type: ignore[attr-defined]
             self._detectors[key] = det
         return det
 
@@ -227,7 +230,7 @@ class BlobDetector:
         grey = grey_u8(image)
         height_px, width_px = grey.shape
         x0, y0, w, h = clip_roi(cfg.roi_px, width_px, height_px)
-        work = grey[y0 : y0 + h, x0 : x0 + w]
+        work: NDArray[Any] = grey[y0 : y0 + h, x0 : x0 + w]
         sx = sy = 1.0
         if cfg.downscale < 1.0:
             w_s, h_s = max(1, round(w * cfg.downscale)), max(1, round(h * cfg.downscale))

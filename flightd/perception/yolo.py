@@ -33,7 +33,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -51,6 +51,7 @@ IntArray = NDArray[np.intp]
 
 PAD_GREY = 114  # ultralytics letterbox fill: the network was trained on this border colour
 DEFAULT_STRIDE_PX = 32  # YOLOv8/11 largest feature stride; input sides must be multiples of it
+MATRIX_NMS_MAX_BOXES = 256  # up to here NMS builds the n x n IoU matrix (0.5 MB of float64)
 PACKAGED_MODEL = Path(__file__).resolve().parents[1] / "models" / "hole_yolo.onnx"
 _OPT_LEVELS = {
     "disabled": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -100,7 +101,8 @@ class YoloConfig:
         "px",
         0,
         8192,
-        "network input (height, width), multiples of the stride; (0, 0) = the model's own static size",
+        "network input (height, width), multiples of the stride; (0, 0) = the model's static size, "
+        "or for a dynamic export its 'imgsz' metadata",
     )
     rect: bool = param(
         False,
@@ -233,13 +235,15 @@ def letterbox_geometry(
 
 def letterbox_image(bgr: NDArray[np.uint8], box: Letterbox) -> NDArray[np.uint8]:
     """The source image resized and padded with grey 114 to box.input_h_px x box.input_w_px."""
+    resized: NDArray[Any] = bgr
     if (box.resized_w_px, box.resized_h_px) != (bgr.shape[1], bgr.shape[0]):
-        bgr = cv2.resize(bgr, (box.resized_w_px, box.resized_h_px), interpolation=cv2.INTER_LINEAR)
+        resized = cv2.resize(bgr, (box.resized_w_px, box.resized_h_px), interpolation=cv2.INTER_LINEAR)
     right = box.input_w_px - box.resized_w_px - box.pad_left_px
     bottom = box.input_h_px - box.resized_h_px - box.pad_top_px
-    return cv2.copyMakeBorder(
-        bgr, box.pad_top_px, bottom, box.pad_left_px, right, cv2.BORDER_CONSTANT, value=(PAD_GREY,) * 3
+    padded = cv2.copyMakeBorder(
+        resized, box.pad_top_px, bottom, box.pad_left_px, right, cv2.BORDER_CONSTANT, value=(PAD_GREY,) * 3
     )
+    return cast(NDArray[np.uint8], padded)
 
 
 def input_tensor(letterboxed_bgr: NDArray[np.uint8], dtype: Any = np.float32) -> NDArray[Any]:
@@ -263,7 +267,7 @@ def bgr_u8(image: Any) -> NDArray[np.uint8]:
     if image.shape[0] == 0 or image.shape[1] == 0:
         raise ValueError(f"image is empty, shape {image.shape}")
     if image.ndim == 2:
-        return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_GRAY2BGR)
+        return cast(NDArray[np.uint8], cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_GRAY2BGR))
     return np.ascontiguousarray(image)
 
 
@@ -331,31 +335,63 @@ def nms(boxes_xyxy: Any, scores: Any, iou_threshold: float, max_keep: int | None
     """Greedy non-maximum suppression; indices of the kept boxes, best score first.
 
     A box is dropped when its IoU with an already kept, better box exceeds `iou_threshold` (torchvision
-    and ultralytics semantics). Each round is vectorised over the remaining boxes, and there are as many
-    rounds as kept boxes.
+    and ultralytics semantics); ties in score keep the lower index first. Up to MATRIX_NMS_MAX_BOXES
+    boxes, all pairwise IoUs are computed at once and the greedy pass only reads a boolean matrix
+    (~0.1 ms for 100 boxes); beyond that, one vectorised round per kept box avoids the n² matrix.
     """
     b = np.asarray(boxes_xyxy, dtype=np.float64).reshape(-1, 4)
     s = np.asarray(scores, dtype=np.float64).reshape(-1)
     if b.shape[0] != s.shape[0]:
         raise ValueError(f"nms: {b.shape[0]} boxes but {s.shape[0]} scores")
-    x1, y1, x2, y2 = b.T
-    area = np.clip(x2 - x1, 0.0, None) * np.clip(y2 - y1, 0.0, None)
     order = np.lexsort((np.arange(s.size), -s))
+    limit = s.size if max_keep is None else max_keep
+    if s.size <= MATRIX_NMS_MAX_BOXES:
+        return order[_nms_matrix(b[order], iou_threshold, limit)]
+    return order[_nms_rounds(b[order], iou_threshold, limit)]
+
+
+def _iou(
+    x1: FloatArray, y1: FloatArray, x2: FloatArray, y2: FloatArray, area: FloatArray, i: Any, rest: Any
+) -> FloatArray:
+    """IoU = inter / union of box(es) i with boxes rest (broadcasting); empty pairs (union 0) give 0."""
+    iw = np.clip(np.minimum(x2[i], x2[rest]) - np.maximum(x1[i], x1[rest]), 0.0, None)
+    ih = np.clip(np.minimum(y2[i], y2[rest]) - np.maximum(y1[i], y1[rest]), 0.0, None)
+    inter = iw * ih
+    union = area[i] + area[rest] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0.0)
+
+
+def _columns(b: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    x1, y1, x2, y2 = (np.ascontiguousarray(c) for c in b.T)
+    area = np.clip(x2 - x1, 0.0, None) * np.clip(y2 - y1, 0.0, None)
+    return x1, y1, x2, y2, area
+
+
+def _nms_matrix(b_sorted: FloatArray, iou_threshold: float, max_keep: int) -> list[int]:
+    n = b_sorted.shape[0]
+    idx = np.arange(n)
+    over = _iou(*_columns(b_sorted), idx[:, None], idx[None, :]) > iou_threshold
+    removed = np.zeros(n, dtype=bool)
     keep: list[int] = []
-    while order.size:
-        i = int(order[0])
+    for i in range(n):
+        if removed[i]:
+            continue
         keep.append(i)
-        if max_keep is not None and len(keep) >= max_keep:
+        if len(keep) >= max_keep:
             break
-        rest = order[1:]
-        iw = np.clip(np.minimum(x2[i], x2[rest]) - np.maximum(x1[i], x1[rest]), 0.0, None)
-        ih = np.clip(np.minimum(y2[i], y2[rest]) - np.maximum(y1[i], y1[rest]), 0.0, None)
-        inter = iw * ih
-        union = area[i] + area[rest] - inter
-        # IoU = inter / union; two empty boxes have union 0 and overlap nothing.
-        iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0.0)
-        order = rest[iou <= iou_threshold]
-    return np.asarray(keep, dtype=np.intp)
+        removed |= over[i]  # also marks earlier boxes, which are already decided
+    return keep
+
+
+def _nms_rounds(b_sorted: FloatArray, iou_threshold: float, max_keep: int) -> list[int]:
+    cols = _columns(b_sorted)
+    remaining = np.arange(b_sorted.shape[0])
+    keep: list[int] = []
+    while remaining.size and len(keep) < max_keep:
+        i, rest = int(remaining[0]), remaining[1:]
+        keep.append(i)
+        remaining = rest[_iou(*cols, i, rest) <= iou_threshold]
+    return keep
 
 
 def batched_nms(
@@ -380,19 +416,13 @@ def to_detections(
     b = xyxy_src.copy()
     b[:, 0::2] = np.clip(b[:, 0::2], 0.0, float(src_w_px))
     b[:, 1::2] = np.clip(b[:, 1::2], 0.0, float(src_h_px))
-    u = (b[:, 0] + b[:, 2]) / 2 - 0.5
-    v = (b[:, 1] + b[:, 3]) / 2 - 0.5
-    size = ((b[:, 2] - b[:, 0]) + (b[:, 3] - b[:, 1])) / 2
-    return tuple(
-        Detection2D(
-            u_px=float(u[k]),
-            v_px=float(v[k]),
-            size_px=float(size[k]),
-            confidence=float(scores[k]),
-            class_id=int(class_ids[k]),
-        )
-        for k in range(b.shape[0])
-    )
+    u = ((b[:, 0] + b[:, 2]) / 2 - 0.5).tolist()
+    v = ((b[:, 1] + b[:, 3]) / 2 - 0.5).tolist()
+    size = (((b[:, 2] - b[:, 0]) + (b[:, 3] - b[:, 1])) / 2).tolist()
+    conf = np.asarray(scores, dtype=np.float64).tolist()
+    cls = np.asarray(class_ids).astype(int).tolist()
+    # Python floats from tolist(): one conversion per array instead of one per element.
+    return tuple(map(Detection2D, u, v, size, conf, cls))
 
 
 # --- the detector ----------------------------------------------------------------------------------
@@ -427,6 +457,23 @@ def parse_names(text: str) -> dict[int, str]:
     if isinstance(value, list | tuple):
         return {i: str(v) for i, v in enumerate(value)}
     return {}
+
+
+def parse_imgsz(text: str) -> tuple[int, int] | None:
+    """Ultralytics `imgsz` metadata, "[640, 640]" or "640", as (height, width); None if absent or odd."""
+    try:
+        value = ast.literal_eval(text) if text else None
+    except (ValueError, SyntaxError):
+        return None
+    if isinstance(value, int):
+        value = [value, value]
+    if (
+        isinstance(value, list | tuple)
+        and len(value) == 2
+        and all(isinstance(v, int) and v > 0 for v in value)
+    ):
+        return int(value[0]), int(value[1])
+    return None
 
 
 def _provider_list(cfg: YoloConfig) -> list[tuple[str, dict[str, Any]]]:
@@ -532,12 +579,17 @@ class YoloDetector:
                     f"onnx.input_size_px {want} differs from the model's static input {model_h}x{model_w} ({path})"
                 )
             input_hw = (int(model_h), int(model_w))  # type: ignore[arg-type]
-        else:
-            if want == (0, 0):
-                raise ModelError(
-                    f"{path}: the model's input size is dynamic ({shape}); set onnx.input_size_px, e.g. [320, 320]"
-                )
+        elif want != (0, 0):
             input_hw = want
+        else:
+            # A dynamic ultralytics export still records the size it was trained and exported at.
+            trained = parse_imgsz(meta.get("imgsz", ""))
+            if trained is None:
+                raise ModelError(
+                    f"{path}: the model's input size is dynamic ({shape}) and has no 'imgsz' metadata; "
+                    "set onnx.input_size_px, e.g. [320, 320]"
+                )
+            input_hw = trained
         if input_hw[0] % stride or input_hw[1] % stride:
             raise ModelError(
                 f"input size {input_hw[0]}x{input_hw[1]} is not a multiple of the model stride {stride}"
