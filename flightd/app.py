@@ -12,7 +12,7 @@ import contextlib
 import math
 import sys
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from flightd.bus import Bus
@@ -28,6 +28,12 @@ from flightd.link.signing import SigningConfig, UnsignedPolicy, load_key
 from flightd.log import get_logger
 from flightd.msgs import SetpointKind
 from flightd.notify import LoopWatchdog, SystemdNotifier
+from flightd.perception.camera import KannalaBrandtCamera
+from flightd.perception.depth import DepthFusion, NormalEstimation
+from flightd.perception.detector import make_detector
+from flightd.perception.extrinsics import RigExtrinsics
+from flightd.perception.task import PerceptionTask
+from flightd.sensors.sources import OpenCVCamera, ReplaySource, SimSensorClient
 
 log = get_logger("flightd.app")
 
@@ -109,6 +115,8 @@ class App:
     link: MavlinkConnection
     control: ControlTask
     notifier: SystemdNotifier
+    sensors: list[Any] = field(default_factory=list)  # camera / ToF backends with an async run()
+    perception: PerceptionTask | None = None
 
     async def _wait_autopilot(self) -> bool:
         try:
@@ -141,6 +149,11 @@ class App:
             async with asyncio.TaskGroup() as tg:
                 control = tg.create_task(self.control.run(), name="control loop")
                 service = tg.create_task(self._service_loop(), name="systemd notify")
+                extras = [
+                    tg.create_task(src.run(), name=f"sensor {type(src).__name__}") for src in self.sensors
+                ]
+                if self.perception is not None:
+                    extras.append(tg.create_task(self.perception.run(), name="perception"))
                 stopper = tg.create_task(shutdown_trigger(), name="shutdown trigger")
                 # SIGTERM must work while we still wait for the autopilot, too.
                 heard = tg.create_task(self._wait_autopilot(), name="wait for autopilot")
@@ -151,17 +164,16 @@ class App:
                         url=self.profile.autopilot.url,
                         timeout_s=self.profile.autopilot.connect_timeout_s,
                     )
-                    control.cancel()
-                    stopper.cancel()
-                    service.cancel()
+                    for t in (control, stopper, service, *extras):
+                        t.cancel()
                     raise TimeoutError("no autopilot heartbeat")
                 heard.cancel()
                 await stopper
                 log.info("shutting down: holding first")
                 self.notifier.stopping()
                 await self.control.shutdown_hold()
-                control.cancel()
-                service.cancel()
+                for t in (control, service, *extras):
+                    t.cancel()
         finally:
             with contextlib.suppress(Exception):
                 await self.link.close()
@@ -183,4 +195,50 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
         odometry_timeout_s=profile.control.odometry_timeout_s,
         servo_angle_rad=servo,
     )
-    return App(profile, bus, clock, link, control, SystemdNotifier())
+    sensors = make_sensors(profile, bus, clock)
+    perception = make_perception(profile, bus) if profile.perception.enabled else None
+    return App(profile, bus, clock, link, control, SystemdNotifier(), sensors, perception)
+
+
+def camera_model(profile: Profile) -> KannalaBrandtCamera:
+    c = profile.camera
+    return KannalaBrandtCamera(c.width_px, c.height_px, c.fx, c.fy, c.cx, c.cy, c.k)
+
+
+def make_sensors(profile: Profile, bus: Bus, clock: LinkClock) -> list[Any]:
+    """Camera and ToF backends from the profile (one object may serve both, as the sim stream does)."""
+    s = profile.sensors
+    out: list[Any] = []
+    if s.camera == "sim" or s.tof == "sim":
+        out.append(SimSensorClient(bus, s.sim_host, s.sim_port, clock.now_s, s.camera_rate_hz))
+    if s.camera == "opencv":
+        out.append(
+            OpenCVCamera(
+                bus,
+                s.camera_source,
+                clock.now_s,
+                clock.sync.remote_from_local,
+                profile.camera.width_px,
+                profile.camera.height_px,
+                s.camera_rate_hz,
+            )
+        )
+    if s.camera == "replay" or s.tof == "replay":
+        out.append(ReplaySource(bus, s.replay_dir, clock.now_s))
+    for src in out:
+        src.rgb.stall_timeout_s = src.tof.stall_timeout_s = s.stall_timeout_s
+    return out
+
+
+def make_perception(profile: Profile, bus: Bus) -> PerceptionTask:
+    p = profile.perception
+    cam = camera_model(profile)
+    rig = RigExtrinsics(p.rig)
+    depth: DepthFusion | NormalEstimation
+    if p.depth.method == "fusion":
+        depth = DepthFusion(p.depth.fusion, cam, rig)
+    else:
+        depth = NormalEstimation(p.depth.plane, cam, rig)
+    return PerceptionTask(
+        bus, make_detector(p.detector), depth, p.depth, math.radians(profile.servo.initial_angle_deg)
+    )

@@ -12,6 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from flightd.perception.depth import DepthConfig
+from flightd.perception.detector import DetectorConfig
+from flightd.perception.extrinsics import RigGeometry
 from flightd.schema import ConfigError, load, param, read_yaml, section
 
 
@@ -124,6 +127,41 @@ class ControlSection:
 
 
 @dataclass(frozen=True)
+class CameraSection:
+    """RGB camera intrinsics: pinhole + Kannala-Brandt (defaults: the thesis camera)."""
+
+    width_px: int = param(1440, "px", 16, 8192, "image width")
+    height_px: int = param(1080, "px", 16, 8192, "image height")
+    fx: float = param(1210.19, "px", 1.0, 1e5, "focal length x")
+    fy: float = param(1211.66, "px", 1.0, 1e5, "focal length y")
+    cx: float = param(717.19, "px", -1e4, 1e5, "principal point x")
+    cy: float = param(486.47, "px", -1e4, 1e5, "principal point y")
+    k: tuple[float, float, float, float] = param(
+        (-0.117170, 0.005431, 0.003128, -0.007101), "", -10.0, 10.0, "Kannala-Brandt k1..k4"
+    )
+
+
+@dataclass(frozen=True)
+class SensorsSection:
+    camera: str = param("none", doc="RGB backend", choices=("none", "sim", "opencv", "replay"))
+    camera_source: str = param("0", doc="opencv: device index, /dev/videoN, GStreamer pipeline or file")
+    camera_rate_hz: float = param(30.0, "Hz", 1.0, 240.0, "nominal RGB rate (health accounting)")
+    tof: str = param("none", doc="ToF backend", choices=("none", "sim", "replay"))
+    sim_host: str = param("127.0.0.1", doc="flightd sim sensor stream host")
+    sim_port: int = param(14600, "", 1, 65535, "flightd sim sensor stream TCP port")
+    replay_dir: str = param("", doc="replay: directory with frames.jsonl")
+    stall_timeout_s: float = param(0.5, "s", 0.05, 30.0, "a source silent this long is reported stalled")
+
+
+@dataclass(frozen=True)
+class PerceptionSection:
+    enabled: bool = param(False, doc="run detector + depth on the sensor streams")
+    detector: DetectorConfig = section(DetectorConfig, "blob or ONNX YOLO")
+    depth: DepthConfig = section(DepthConfig, "depth for detections: full fusion or plane fit")
+    rig: RigGeometry = section(RigGeometry, "camera arm, ToF mount and end-effector tip")
+
+
+@dataclass(frozen=True)
 class LogSection:
     level: str = param("info", doc="log level", choices=("debug", "info", "warning", "error"))
     json: bool | None = param(None, doc="JSON lines; unset = JSON unless on a terminal")
@@ -135,6 +173,9 @@ class Profile:
     autopilot: AutopilotSection = section(AutopilotSection)
     servo: ServoSection = section(ServoSection)
     control: ControlSection = section(ControlSection)
+    camera: CameraSection = section(CameraSection, "RGB camera intrinsics")
+    sensors: SensorsSection = section(SensorsSection, "camera and ToF backends")
+    perception: PerceptionSection = section(PerceptionSection, "detector, depth fusion, rig geometry")
     log: LogSection = section(LogSection)
 
 

@@ -1,0 +1,112 @@
+"""Perception tasks: detector on camera frames, depth (fusion or plane) on ToF frames, 3D lift.
+
+Subscribes: camera (CameraFrame), tof (ToFFrame), servo_state (ServoState).
+Publishes: detections (Detections), detections_3d (Detections3D), wall_plane (WallPlane, plane mode).
+
+The numeric work runs in one single-thread executor per stage (OpenCV and onnxruntime release the
+GIL), so the 200 Hz control loop keeps its period. Each stage takes the newest frame when it is
+free and skips older ones (latest-value topics count what was skipped). Depth is looked up at the
+camera frame's own timestamp in a short history of ToF results, never "the latest".
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+from flightd.bus import Bus
+from flightd.log import get_logger
+from flightd.msgs import CameraFrame, Detections, Detections3D, ServoState, ToFFrame, WallPlane
+from flightd.perception.depth import DepthConfig, DepthFusion, DepthLookup, NormalEstimation, PlaneDepth
+from flightd.perception.detector import MeteredDetector
+
+log = get_logger("flightd.perception")
+
+
+class PerceptionTask:
+    INPUTS = (CameraFrame, ToFFrame, ServoState)
+    OUTPUTS = (Detections, Detections3D, WallPlane)
+
+    def __init__(
+        self,
+        bus: Bus,
+        detector: MeteredDetector,
+        depth: DepthFusion | NormalEstimation,
+        depth_config: DepthConfig,
+        default_arm_angle_rad: float = 0.0,
+    ) -> None:
+        self.detector = detector
+        self.depth = depth
+        self.lookup = DepthLookup(depth_config.lookup)
+        self.camera = bus.topic("camera", CameraFrame)
+        self.tof = bus.topic("tof", ToFFrame)
+        self.servo = bus.topic("servo_state", ServoState)
+        self.t_det = bus.topic("detections", Detections)
+        self.t_det3 = bus.topic("detections_3d", Detections3D)
+        self.t_plane = bus.topic("wall_plane", WallPlane)
+        self.default_arm_angle_rad = default_arm_angle_rad
+        # Subscribed at construction: a frame published before run() starts is still seen.
+        self._camera_sub = self.camera.subscribe()
+        self._tof_sub = self.tof.subscribe()
+        self._det_pool = ThreadPoolExecutor(1, thread_name_prefix="detector")
+        self._depth_pool = ThreadPoolExecutor(1, thread_name_prefix="depth")
+        self.depth_frames = 0
+        self.depth_errors = 0
+
+    def arm_angle_for(self, frame_angle: float | None) -> float:
+        """The frame's own arm angle if the backend knew it, else the servo's latest feedback."""
+        if frame_angle is not None and math.isfinite(frame_angle):
+            return frame_angle
+        s = self.servo.latest()
+        return s.angle_rad if s is not None else self.default_arm_angle_rad
+
+    async def run(self) -> None:
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._camera_loop(), name="detector")
+                tg.create_task(self._tof_loop(), name="depth")
+        finally:
+            self._det_pool.shutdown(wait=False, cancel_futures=True)
+            self._depth_pool.shutdown(wait=False, cancel_futures=True)
+
+    async def _camera_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        sub = self._camera_sub
+        while True:
+            frame = await sub.next()
+            dets = await loop.run_in_executor(
+                self._det_pool, self.detector.detect, frame.image, frame.t_s, frame.frame_id
+            )
+            self.t_det.publish(dets)
+            self.t_det3.publish(self.lookup.lift(dets))
+
+    async def _tof_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        sub = self._tof_sub
+        while True:
+            tof = await sub.next()
+            angle = self.arm_angle_for(None)
+            try:
+                result = await loop.run_in_executor(self._depth_pool, self._depth_of, tof, angle)
+            except Exception:  # a bad cloud must not stop depth for the next one
+                self.depth_errors += 1
+                log.exception("depth failed", frame_id=tof.frame_id)
+                continue
+            self.depth_frames += 1
+            self.lookup.push(result)
+            if isinstance(result, PlaneDepth):
+                self.t_plane.publish(result.plane)
+
+    def _depth_of(self, tof: ToFFrame, angle: float) -> Any:
+        if isinstance(self.depth, DepthFusion):
+            return self.depth.fuse(tof, angle)
+        return self.depth.estimate(tof, angle)
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "detector": self.detector.status(),
+            "depth_frames": self.depth_frames,
+            "depth_errors": self.depth_errors,
+        }
