@@ -158,7 +158,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=10.0, help="per case")
     ap.add_argument("--cases", default="idle,opencv,python")
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats per case; medians are reported")
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="interleaved repeats per case; medians are reported"
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument(
         "--switch-interval-ms",
@@ -182,7 +184,9 @@ def main() -> int:
     cases = args.cases.split(",")
     runs: dict[str, list[dict[str, float | str]]] = {c: [] for c in cases}
     # Interleave the cases so that a noisy neighbour on the machine hits all of them alike.
-    for _rep, case in tqdm([(r, c) for r in range(args.repeats) for c in cases], desc="runs", disable=args.json):
+    for _rep, case in tqdm(
+        [(r, c) for r in range(args.repeats) for c in cases], desc="runs", disable=args.json
+    ):
         runs[case].append(measure(case, args.seconds))
     rows = [median_row(case, runs[case]) for case in cases]
     if args.json:
