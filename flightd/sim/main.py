@@ -12,14 +12,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import signal
 import sys
 from typing import TextIO
 
 from flightd.log import configure_logging, get_logger
+from flightd.perception.extrinsics import RigExtrinsics
 from flightd.schema import ConfigError
 from flightd.sim.autopilot import LINK_NAMES, Autopilot
 from flightd.sim.scenario import Scenario, load_scenario
+from flightd.sim.scene import Scene
+from flightd.sim.sensors import SensorStreamer
 from flightd.sim.server import LinkSpec, SimServer
 
 log = get_logger("flightd.sim")
@@ -83,6 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth-log", metavar="FILE", help="write the true state as JSON lines at 20 Hz sim time")
     p.add_argument("--duration", type=_positive, default=None, metavar="S", help="exit after S sim seconds")
     p.add_argument("--profile", metavar="P", help="flightd profile (accepted for symmetry; not used yet)")
+    p.add_argument(
+        "--sensor-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="render RGB + ToF and stream them on this TCP port (0: any free port; overrides the scenario)",
+    )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
 
@@ -122,7 +133,16 @@ async def _run(args: argparse.Namespace, scenario: Scenario, truth: TextIO | Non
         LinkSpec(LINK_NAMES[0], args.host, args.offboard_bind_port, args.offboard_port),
         LinkSpec(LINK_NAMES[1], args.host, args.gcs_bind_port, args.gcs_port),
     ]
-    server = SimServer(ap, links, speed=args.speed, truth_log=truth, duration_s=args.duration)
+    sensors = None
+    if scenario.sensors.enabled or args.sensor_port is not None:
+        cfg = scenario.sensors
+        if args.sensor_port is not None:
+            cfg = dataclasses.replace(cfg, enabled=True, port=args.sensor_port)
+        scene = Scene(scenario.scene, seed=seed)
+        sensors = SensorStreamer(scene, RigExtrinsics(scenario.rig), cfg, host=args.host)
+    server = SimServer(
+        ap, links, speed=args.speed, truth_log=truth, duration_s=args.duration, sensors=sensors
+    )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -146,12 +166,19 @@ async def _run(args: argparse.Namespace, scenario: Scenario, truth: TextIO | Non
         offboard_to=f"{args.host}:{args.offboard_port}",
         gcs_bind=f"{args.host}:{bound['gcs']}",
         gcs_to=f"{args.host}:{args.gcs_port}",
+        sensor_port=sensors.port if sensors is not None else None,
     )
     try:
         report = await server.run(stop)
     finally:
         await server.close()
-    log.info("sim stopped", **report.as_dict(), status=ap.status(), tx=dict(server.tx_counts))
+    log.info(
+        "sim stopped",
+        **report.as_dict(),
+        status=ap.status(),
+        tx=dict(server.tx_counts),
+        sensors=sensors.status() if sensors is not None else None,
+    )
     return 0
 
 

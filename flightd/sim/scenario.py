@@ -16,7 +16,10 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from flightd.perception.extrinsics import RigGeometry
 from flightd.schema import ConfigError, load, load_file, param, section
+from flightd.sim.scene import SceneConfig
+from flightd.sim.sensors import SensorStreamConfig
 
 Vec3 = tuple[float, float, float]
 
@@ -181,6 +184,9 @@ class Scenario:
     odometry: OdometryConfig = section(OdometryConfig, "estimator output model")
     servo: ServoConfig = section(ServoConfig, "arm tilt servo")
     autopilot: AutopilotConfig = section(AutopilotConfig, "PX4-like autopilot behaviour")
+    sensors: SensorStreamConfig = section(SensorStreamConfig, "RGB + ToF rendering and streaming")
+    scene: SceneConfig = section(SceneConfig, "wall, targets, distractors, lighting, camera and ToF models")
+    rig: RigGeometry = section(RigGeometry, "camera arm and ToF mount (must match the daemon's profile)")
 
 
 def load_scenario(path: str | Path | None) -> Scenario:

@@ -33,6 +33,7 @@ from flightd.link.transport import UdpTransport
 from flightd.link.url import LinkUrl, Scheme
 from flightd.log import get_logger
 from flightd.sim.autopilot import LINK_NAMES, Autopilot, Out
+from flightd.sim.sensors import SensorStreamer
 
 log = get_logger("flightd.sim.server")
 
@@ -95,6 +96,7 @@ class SimServer:
         speed: float = 1.0,
         truth_log: TextIO | None = None,
         duration_s: float | None = None,
+        sensors: SensorStreamer | None = None,
     ) -> None:
         if len(links) != len(LINK_NAMES):
             raise ValueError(f"expected {len(LINK_NAMES)} links ({', '.join(LINK_NAMES)}), got {len(links)}")
@@ -105,6 +107,7 @@ class SimServer:
         self.speed = speed
         self.truth_log = truth_log
         self.duration_s = duration_s
+        self.sensors = sensors
         self.codecs = [MavCodec(autopilot.system_id, autopilot.component_id) for _ in links]
         self.transports: list[UdpTransport] = []
         self.tx_counts: collections.Counter[str] = collections.Counter()
@@ -112,6 +115,8 @@ class SimServer:
         self._truth_lines = 0
 
     async def start(self) -> None:
+        if self.sensors is not None:
+            await self.sensors.start()
         for i, spec in enumerate(self.links):
             url = LinkUrl(Scheme.UDPIN, host=spec.host, port=spec.bind_port)
             tr = UdpTransport(url, functools.partial(self._on_bytes, i))
@@ -123,6 +128,8 @@ class SimServer:
         return {spec.name: tr.local_address[1] for spec, tr in zip(self.links, self.transports, strict=True)}
 
     async def close(self) -> None:
+        if self.sensors is not None:
+            await self.sensors.close()
         for tr in self.transports:
             await tr.close()
         if self.truth_log is not None:
@@ -153,6 +160,8 @@ class SimServer:
 
     def _step(self) -> None:
         self._send(self.ap.step())
+        if self.sensors is not None:
+            self.sensors.tick(self.ap.t_s, self.ap.vehicle, self.ap.servo.angle_rad)
         if self.truth_log is not None and self.ap.t_us >= self._truth_next_us:
             self._write_truth()
 
