@@ -1,0 +1,148 @@
+#!/usr/bin/env python3
+"""flightd benchmarks, one entry point. Figures are printed, never asserted.
+
+tools/bench.py perception [--json] [--repeats N] [--model PATH]
+    median ms per frame, single-threaded (cv2.setNumThreads(1), onnxruntime intra_op = 1):
+    blob_ms at 1440x1080 and 640x480 on a frame rendered by the simulator's scene, onnx_ms at 320
+    and 640 input (the shipped model when it matches, else a YOLOv8n-shaped stand-in), fusion_ms for
+    a 640x480 ToF cloud rendered by the scene, normal_ms (plane fit), and pipeline_hz of the whole
+    chain at the default profile (blob detector + full fusion + 3D lift, one core).
+tools/bench.py loop [...]      the 200 Hz control-loop period benchmark (tools/bench_loop.py)
+tools/bench.py link [...]      MAVLink loopback throughput (tools/bench_link.py)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import runpy
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tools"))
+
+
+def median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    xs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        xs.append((time.perf_counter() - t0) * 1e3)
+    return round(statistics.median(xs), 3)
+
+
+def perception(args: argparse.Namespace) -> dict[str, Any]:
+    import cv2
+    import numpy as np
+
+    cv2.setNumThreads(1)
+    from flightd.config import Profile
+    from flightd.msgs import Detections, ToFFrame
+    from flightd.perception.blob import BlobConfig, BlobDetector
+    from flightd.perception.camera import KannalaBrandtCamera
+    from flightd.perception.depth import DepthFusion, DepthLookup, NormalEstimation
+    from flightd.perception.extrinsics import RigExtrinsics
+    from flightd.perception.yolo import ModelError, YoloConfig, YoloDetector
+    from flightd.schema import load
+    from flightd.sim.scene import Scene, SceneConfig
+
+    profile = load(Profile, {})
+    scene = Scene(SceneConfig(), seed=args.seed)
+    T_world_cam = scene.view_of_target(2.0, azimuth_deg=10.0, elevation_deg=5.0)
+    frame, _truth = scene.render_rgb(T_world_cam, t_s=1.0)
+    vga = cv2.resize(frame, (640, 480), interpolation=cv2.INTER_AREA)
+    rig = RigExtrinsics(profile.perception.rig)
+    # ToF pose: the body is where the camera's arm puts it (tilt 0), the ToF rigid on it
+    T_world_body = T_world_cam @ np.linalg.inv(rig.T_body_cam(0.0))
+    cloud = scene.render_tof(T_world_body @ rig.T_body_tof(), 1.0)
+    tof = ToFFrame(1.0, 1, cloud)
+    cam = KannalaBrandtCamera.thesis()
+    out: dict[str, Any] = {
+        "bench": "perception",
+        "repeats": args.repeats,
+        "threads": 1,
+        "tof_nan_fraction": round(float(np.isnan(cloud[..., 2]).mean()), 3),
+    }
+
+    blob = BlobDetector(BlobConfig())
+    out["blob_ms_1440x1080"] = median_ms(lambda: blob.find(frame), args.repeats)
+    out["blob_ms_640x480"] = median_ms(lambda: blob.find(vga), args.repeats)
+
+    model = Path(args.model) if args.model else ROOT / "flightd" / "models" / "hole_yolo.onnx"
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in (320, 640):
+            det = None
+            if model.exists():
+                try:
+                    det = YoloDetector(YoloConfig(model_path=str(model), input_size_px=(size, size)))
+                    out[f"onnx_model_{size}"] = str(model.name)
+                except ModelError:
+                    det = None  # a static export of another size
+            if det is None:
+                import bench_detectors
+
+                path = Path(tmp) / f"standin_{size}.onnx"
+                bench_detectors.yolo_like_model(path, (size, size))
+                det = YoloDetector(YoloConfig(model_path=str(path)))
+                out[f"onnx_model_{size}"] = "YOLOv8n-shaped stand-in (random weights)"
+            out[f"onnx_ms_{size}"] = median_ms(lambda d=det: d.find(frame), max(5, args.repeats // 4))
+
+    fusion = DepthFusion(profile.perception.depth.fusion, cam, rig)
+    plane = NormalEstimation(profile.perception.depth.plane, cam, rig)
+    out["fusion_ms"] = median_ms(lambda: fusion.fuse(tof, 0.0), args.repeats)
+    out["fusion_output_px"] = (
+        f"{profile.perception.depth.fusion.width_px}x{profile.perception.depth.fusion.height_px}"
+    )
+    out["normal_ms"] = median_ms(lambda: plane.estimate(tof, 0.0), args.repeats)
+
+    # The chain at the default profile, one core: detect, fuse the ToF frame, lift the detections.
+    lookup = DepthLookup(profile.perception.depth.lookup)
+
+    def chain() -> None:
+        items = blob.find(frame)
+        lookup.push(fusion.fuse(tof, 0.0))
+        lookup.lift(Detections(1.0, 1, "blob", items))
+
+    chain_ms = median_ms(chain, args.repeats)
+    out["pipeline_ms"] = chain_ms
+    out["pipeline_hz"] = round(1e3 / chain_ms, 1)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("loop", "link"):
+        sys.argv = [f"bench_{argv[0]}.py", *argv[1:]]
+        runpy.run_path(str(ROOT / "tools" / f"bench_{argv[0]}.py"), run_name="__main__")
+        return 0
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=("perception", "loop", "link"))
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--model", default=None, help="ONNX detector to time (default: the shipped model)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    from flightd.log import configure_logging
+
+    configure_logging("warning")
+    res = perception(args)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        w = max(len(k) for k in res)
+        for k, v in res.items():
+            print(f"{k:<{w}}  {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
