@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import math
 import sys
+import time
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any
@@ -40,6 +41,7 @@ log = get_logger("flightd.app")
 # Python hands the GIL over every 5 ms by default: a perception thread between two OpenCV calls
 # could then hold the 200 Hz loop for a whole period. 1 ms bounds that wait (tools/bench_loop.py).
 GIL_SWITCH_INTERVAL_S = 0.001
+SENSOR_REPORT_PERIOD_S = 5.0  # sensor health and perception counters in the log this often
 
 
 def link_config(profile: Profile) -> LinkConfig:
@@ -130,9 +132,13 @@ class App:
         gate = LoopWatchdog()
         period_s = self.notifier.watchdog_s / 2 if self.notifier.watchdog_s else 1.0
         last_status = ""
+        last_report = time.monotonic()
         while True:
             # Wall-clock period: the watchdog is systemd's, not the autopilot's.
             await asyncio.sleep(period_s)
+            if time.monotonic() - last_report >= SENSOR_REPORT_PERIOD_S:
+                last_report = time.monotonic()
+                self._report_sensors()
             if self.notifier.watchdog_s and gate.should_feed(self.control.steps):
                 self.notifier.watchdog()
             st = self.control.status()
@@ -140,6 +146,19 @@ class App:
             if text != last_status:
                 self.notifier.status(text)
                 last_status = text
+
+    def _report_sensors(self) -> None:
+        """Sensor health and perception counters, and a warning for every source that stalled."""
+        for src in self.sensors:
+            st = src.status()
+            log.info("sensors", **st)
+            for name, h in st.items():
+                if h["state"] in ("stalled", "dead"):
+                    log.warning(
+                        "sensor source unhealthy", source=name, state=h["state"], received=h["received"]
+                    )
+        if self.perception is not None:
+            log.info("perception", **self.perception.status())
 
     async def run(self, shutdown_trigger: Callable[[], Coroutine[Any, Any, object]]) -> None:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)

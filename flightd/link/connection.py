@@ -205,13 +205,12 @@ class MavlinkConnection:
                 self.t_servo.publish(ServoState(msg.time_usec * 1e-6, self.config.servo.from_pwm(pwm)))
             return
         if kind == "ACTUATOR_OUTPUT_STATUS":
-            idx = self.config.servo.actuator_index - 1
-            if self.autopilot is Autopilot.PX4 and 0 <= idx < len(msg.actuator):
-                val = float(msg.actuator[idx])
-                if val == val:
-                    self.t_servo.publish(
-                        ServoState(msg.time_usec * 1e-6, self.config.servo.from_normalized(val))
-                    )
+            # PX4 reports its output values here (PWM in us on PWM outputs), indexed by output channel.
+            idx = self.config.servo.servo_instance - 1
+            if 0 <= idx < len(msg.actuator):
+                pwm = float(msg.actuator[idx])
+                if pwm == pwm and pwm > 0:
+                    self.t_servo.publish(ServoState(msg.time_usec * 1e-6, self.config.servo.from_pwm(pwm)))
             return
         odo = self.odometry.feed(msg)
         if odo is not None:

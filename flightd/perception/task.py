@@ -54,6 +54,8 @@ class PerceptionTask:
         self._depth_pool = ThreadPoolExecutor(1, thread_name_prefix="depth")
         self.depth_frames = 0
         self.depth_errors = 0
+        self.points_total = 0
+        self.points_valid = 0
 
     def arm_angle_for(self, frame_angle: float | None) -> float:
         """The frame's own arm angle if the backend knew it, else the servo's latest feedback."""
@@ -80,7 +82,10 @@ class PerceptionTask:
                 self._det_pool, self.detector.detect, frame.image, frame.t_s, frame.frame_id
             )
             self.t_det.publish(dets)
-            self.t_det3.publish(self.lookup.lift(dets))
+            d3 = self.lookup.lift(dets)
+            self.points_total += len(d3.points)
+            self.points_valid += sum(1 for p in d3.points if p.valid)
+            self.t_det3.publish(d3)
 
     async def _tof_loop(self) -> None:
         loop = asyncio.get_running_loop()
@@ -105,8 +110,15 @@ class PerceptionTask:
         return self.depth.estimate(tof, angle)
 
     def status(self) -> dict[str, Any]:
+        last = self.t_det3.latest()
+        latest = (
+            [] if last is None else [[round(c, 3) for c in p.p_cam_m] for p in last.points if p.valid][:20]
+        )
         return {
             "detector": self.detector.status(),
             "depth_frames": self.depth_frames,
             "depth_errors": self.depth_errors,
+            "points_total": self.points_total,
+            "points_valid": self.points_valid,
+            "latest_valid_p_cam_m": latest,
         }

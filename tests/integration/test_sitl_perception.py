@@ -1,0 +1,47 @@
+"""SITL with sensors: the simulator renders RGB + ToF from the true pose and streams them; the daemon's
+`sim` backend, blob detector and depth fusion find the target hole and lift it to 3D where it is."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from flightd.harness import GcsObserver, SitlPorts, start_daemon, start_sim
+
+pytestmark = [pytest.mark.sitl, pytest.mark.timeout(180)]
+
+
+async def test_daemon_sees_the_hole_at_its_true_position(tmp_path):
+    ports = SitlPorts.pick()
+    sim = await start_sim(ports, seed=2, extra=("--sensor-port", "0"))
+    sensor_port = sim.find("sim ready")[0]["sensor_port"]
+    gcs = GcsObserver(ports.gcs)
+    await gcs.start()
+    daemon = await start_daemon(
+        ports, profile="profiles/sitl_perception.yaml", overrides=(f"sensors.sim_port={sensor_port}",)
+    )
+    try:
+        await daemon.wait_event("plan step", 60, name="hold 20s")
+        # the perception log comes every 5 s; wait for two while hovering in front of the wall
+        n0 = len(daemon.find("perception"))
+        for _ in range(200):
+            if len(daemon.find("perception")) >= n0 + 2:
+                break
+            await __import__("asyncio").sleep(0.1)
+    finally:
+        await daemon.stop()
+        await gcs.close()
+        await sim.stop()
+    reports = daemon.find("perception")
+    assert reports, daemon.lines[-20:]
+    last = reports[-1]
+    assert last["depth_frames"] > 5 and last["detector"]["frames"] > 5
+    assert last["points_valid"] > 0.5 * last["points_total"]  # depth found for most detections
+    sensors = daemon.find("sensors")[-1]
+    assert sensors["rgb"]["received"] > 5 and sensors["tof"]["received"] > 5
+    # Hovering 1.5 m up, facing north, 3 m from the wall: the hole (2.99 m north, 1.5 m up) sits about
+    # 2.54 m ahead of the camera (0.45 m ahead of the body, 6 cm above it) and close to its axis.
+    candidates = [p for r in reports[-2:] for p in r["latest_valid_p_cam_m"]]
+    best = min(candidates, key=lambda p: math.dist(p, (0.0, 0.06, 2.54)), default=None)
+    assert best is not None and math.dist(best, (0.0, 0.06, 2.54)) < 0.15, (candidates, reports)
