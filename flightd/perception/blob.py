@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from flightd.msgs import Detection2D
+from flightd.perception.image import checked_u8
 from flightd.schema import ConfigError, param
 
 _INF_F32 = np.float32(np.inf)
@@ -174,18 +175,7 @@ def opencv_params(config: BlobConfig, scale: float = 1.0) -> Any:
 
 def grey_u8(image: Any) -> NDArray[np.uint8]:
     """The image as a contiguous HxW uint8 grey array, or ValueError saying what the image is instead."""
-    if image is None:
-        raise ValueError("image is None")
-    if not isinstance(image, np.ndarray):
-        raise ValueError(f"image must be a numpy array, is {type(image).__name__}")
-    if image.dtype != np.uint8:
-        raise ValueError(f"image dtype is {image.dtype}, expected uint8 (HxWx3 BGR or HxW grey)")
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
-        raise ValueError(f"image shape is {image.shape}, expected HxW, HxWx1 or HxWx3")
-    if image.shape[0] == 0 or image.shape[1] == 0:
-        raise ValueError(f"image is empty, shape {image.shape}")
+    image = checked_u8(image)
     if image.ndim == 3:
         # BGR weights of cv2 (ITU-R BT.601); SimpleBlobDetector would convert the same way internally.
         return cast(NDArray[np.uint8], cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_BGR2GRAY))

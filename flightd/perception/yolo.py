@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 
 from flightd.log import get_logger
 from flightd.msgs import Detection2D
+from flightd.perception.image import checked_u8
 from flightd.schema import ConfigError, param
 
 log = get_logger("flightd.perception.yolo")
@@ -254,18 +255,7 @@ def input_tensor(letterboxed_bgr: NDArray[np.uint8], dtype: Any = np.float32) ->
 
 def bgr_u8(image: Any) -> NDArray[np.uint8]:
     """The image as contiguous HxWx3 uint8 BGR (grey is replicated), or ValueError saying what it is instead."""
-    if image is None:
-        raise ValueError("image is None")
-    if not isinstance(image, np.ndarray):
-        raise ValueError(f"image must be a numpy array, is {type(image).__name__}")
-    if image.dtype != np.uint8:
-        raise ValueError(f"image dtype is {image.dtype}, expected uint8 (HxWx3 BGR or HxW grey)")
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
-        raise ValueError(f"image shape is {image.shape}, expected HxW, HxWx1 or HxWx3")
-    if image.shape[0] == 0 or image.shape[1] == 0:
-        raise ValueError(f"image is empty, shape {image.shape}")
+    image = checked_u8(image)
     if image.ndim == 2:
         return cast(NDArray[np.uint8], cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_GRAY2BGR))
     return np.ascontiguousarray(image)
