@@ -34,6 +34,7 @@ from flightd.perception.depth import DepthFusion, NormalEstimation
 from flightd.perception.detector import make_detector
 from flightd.perception.extrinsics import RigExtrinsics
 from flightd.perception.task import PerceptionTask
+from flightd.record.task import RecorderTask
 from flightd.sensors.sources import OpenCVCamera, ReplaySource, SimSensorClient
 
 log = get_logger("flightd.app")
@@ -119,6 +120,7 @@ class App:
     notifier: SystemdNotifier
     sensors: list[Any] = field(default_factory=list)  # camera / ToF backends with an async run()
     perception: PerceptionTask | None = None
+    recorder: RecorderTask | None = None
 
     async def _wait_autopilot(self) -> bool:
         try:
@@ -163,6 +165,8 @@ class App:
     async def run(self, shutdown_trigger: Callable[[], Coroutine[Any, Any, object]]) -> None:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         await self.link.start()
+        if self.recorder is not None and self.profile.record.autostart:
+            self.recorder.start()
         self.notifier.ready(f"waiting for autopilot on {self.profile.autopilot.url}")
         try:
             async with asyncio.TaskGroup() as tg:
@@ -194,6 +198,8 @@ class App:
                 for t in (control, service, *extras):
                     t.cancel()
         finally:
+            if self.recorder is not None:
+                await self.recorder.stop()
             with contextlib.suppress(Exception):
                 await self.link.close()
             log.info("stopped", link=self.link.status(), control=self.control.status())
@@ -216,7 +222,9 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
     )
     sensors = make_sensors(profile, bus, clock)
     perception = make_perception(profile, bus) if profile.perception.enabled else None
-    return App(profile, bus, clock, link, control, SystemdNotifier(), sensors, perception)
+    recorder = RecorderTask(bus, profile.record.directory)
+    link.raw_listeners.append(recorder.on_mavlink)
+    return App(profile, bus, clock, link, control, SystemdNotifier(), sensors, perception, recorder)
 
 
 def camera_model(profile: Profile) -> KannalaBrandtCamera:

@@ -142,6 +142,10 @@ class Bus:
         self._topics[name] = t
         return t
 
+    def find(self, name: str) -> Topic[Any] | None:
+        """The topic of that name if something created it, else None (introspection, recording)."""
+        return self._topics.get(name)
+
     def queue(self, name: str, maxsize: int = 8) -> BoundedQueue[Any]:
         if name not in self._queues:
             self._queues[name] = BoundedQueue(name, maxsize)

@@ -162,6 +162,12 @@ class PerceptionSection:
 
 
 @dataclass(frozen=True)
+class RecordSection:
+    directory: str = param("flights", doc="where recordings (.mcap + .tlog) are written")
+    autostart: bool = param(False, doc="start recording at start-up (else: operator record start)")
+
+
+@dataclass(frozen=True)
 class LogSection:
     level: str = param("info", doc="log level", choices=("debug", "info", "warning", "error"))
     json: bool | None = param(None, doc="JSON lines; unset = JSON unless on a terminal")
@@ -176,6 +182,7 @@ class Profile:
     camera: CameraSection = section(CameraSection, "RGB camera intrinsics")
     sensors: SensorsSection = section(SensorsSection, "camera and ToF backends")
     perception: PerceptionSection = section(PerceptionSection, "detector, depth fusion, rig geometry")
+    record: RecordSection = section(RecordSection, "flight recorder")
     log: LogSection = section(LogSection)
 
 

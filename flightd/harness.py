@@ -72,6 +72,19 @@ class Proc:
             f"{self.name}: no {event!r} {match or ''} within {timeout_s}s; last output:\n{tail}"
         )
 
+    async def wait_count(self, event: str, count: int, timeout_s: float) -> list[dict[str, Any]]:
+        """Wait until `event` has been logged at least `count` times (new ones, not just the first)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            found = self.find(event)
+            if len(found) >= count:
+                return found
+            if self.proc.returncode is not None:
+                break
+            await asyncio.sleep(0.05)
+        tail = "\n".join(self.lines[-30:])
+        raise TimeoutError(f"{self.name}: {event!r} seen {len(self.find(event))} < {count} times; last output:\n{tail}")
+
     async def stop(self, sig: int = signal.SIGTERM) -> int:
         if self.proc.returncode is None:
             with contextlib.suppress(ProcessLookupError):

@@ -106,6 +106,7 @@ class MavlinkConnection:
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._timesync_pending: dict[int, float] = {}
         self._listeners: list[Callable[[Any], None]] = []
+        self.raw_listeners: list[Callable[[bytes], None]] = []  # every frame, both ways (the .tlog)
         self._tasks: list[asyncio.Task[None]] = []
         self.t_odometry = bus.topic("odometry", Odometry)
         self.t_vehicle = bus.topic("vehicle_status", VehicleStatus)
@@ -153,6 +154,8 @@ class MavlinkConnection:
     def _on_bytes(self, data: bytes, peer: Any) -> None:
         stream = None if self.transport.datagram else peer
         for msg in self.codec.decode(data, datagram=self.transport.datagram, stream=stream):
+            for raw in self.raw_listeners:
+                raw(bytes(msg.get_msgbuf()))
             try:
                 self._handle(msg)
             except Exception:  # one bad message must not stop the link
@@ -373,7 +376,10 @@ class MavlinkConnection:
     # --- send -------------------------------------------------------------------------------------
 
     def send(self, msg: Any) -> None:
-        self.transport.send(self.codec.encode(msg))
+        frame = self.codec.encode(msg)
+        for raw in self.raw_listeners:
+            raw(frame)
+        self.transport.send(frame)
 
     def time_boot_ms(self) -> int:
         return max(0, int(self.clock.now_s() * 1000))

@@ -87,9 +87,8 @@ async def test_link_loss_holds_and_resumes_only_when_told(tmp_path):
         await daemon.wait_event("autopilot link lost", 15)
         # When an autopilot comes back on the same port
         sim2 = await start_sim(ports, speed=1.0, seed=4)
-        await daemon.wait_event("odometry streaming", 30)
-        connected = daemon.find("autopilot connected")
-        assert len(connected) >= 2
+        await daemon.wait_count("autopilot connected", 2, 30)
+        await daemon.wait_count("odometry streaming", 2, 30)
         await asyncio.sleep(3.0)
         # Then the daemon keeps holding: it does not re-enter offboard by itself
         assert gcs.mode != "OFFBOARD"
