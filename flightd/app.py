@@ -36,6 +36,8 @@ from flightd.perception.extrinsics import RigExtrinsics
 from flightd.perception.task import PerceptionTask
 from flightd.record.task import RecorderTask
 from flightd.sensors.sources import OpenCVCamera, ReplaySource, SimSensorClient
+from flightd.tracking.core import TargetTracker
+from flightd.tracking.task import TrackingTask
 
 log = get_logger("flightd.app")
 
@@ -121,6 +123,7 @@ class App:
     sensors: list[Any] = field(default_factory=list)  # camera / ToF backends with an async run()
     perception: PerceptionTask | None = None
     recorder: RecorderTask | None = None
+    tracking: TrackingTask | None = None
 
     async def _wait_autopilot(self) -> bool:
         try:
@@ -161,6 +164,8 @@ class App:
                     )
         if self.perception is not None:
             log.info("perception", **self.perception.status())
+        if self.tracking is not None:
+            log.info("tracking", **self.tracking.status())
 
     async def run(self, shutdown_trigger: Callable[[], Coroutine[Any, Any, object]]) -> None:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
@@ -177,6 +182,8 @@ class App:
                 ]
                 if self.perception is not None:
                     extras.append(tg.create_task(self.perception.run(), name="perception"))
+                if self.tracking is not None:
+                    extras.append(tg.create_task(self.tracking.run(), name="tracking"))
                 stopper = tg.create_task(shutdown_trigger(), name="shutdown trigger")
                 # SIGTERM must work while we still wait for the autopilot, too.
                 heard = tg.create_task(self._wait_autopilot(), name="wait for autopilot")
@@ -224,7 +231,18 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
     perception = make_perception(profile, bus) if profile.perception.enabled else None
     recorder = RecorderTask(bus, profile.record.directory)
     link.raw_listeners.append(recorder.on_mavlink)
-    return App(profile, bus, clock, link, control, SystemdNotifier(), sensors, perception, recorder)
+    tracking = None
+    if profile.perception.enabled:
+        p = profile.perception
+        tracking = TrackingTask(
+            bus,
+            TargetTracker(p.tracking),
+            RigExtrinsics(p.rig),
+            link,
+            p.landing_target_rate_hz,
+            math.radians(profile.servo.initial_angle_deg),
+        )
+    return App(profile, bus, clock, link, control, SystemdNotifier(), sensors, perception, recorder, tracking)
 
 
 def camera_model(profile: Profile) -> KannalaBrandtCamera:

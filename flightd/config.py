@@ -16,6 +16,7 @@ from flightd.perception.depth import DepthConfig
 from flightd.perception.detector import DetectorConfig
 from flightd.perception.extrinsics import RigGeometry
 from flightd.schema import ConfigError, load, param, read_yaml, section
+from flightd.tracking.core import TrackerConfig
 
 
 @dataclass(frozen=True)
@@ -159,6 +160,10 @@ class PerceptionSection:
     detector: DetectorConfig = section(DetectorConfig, "blob or ONNX YOLO")
     depth: DepthConfig = section(DepthConfig, "depth for detections: full fusion or plane fit")
     rig: RigGeometry = section(RigGeometry, "camera arm, ToF mount and end-effector tip")
+    tracking: TrackerConfig = section(TrackerConfig, "target estimator (thesis 3.1.3)")
+    landing_target_rate_hz: float = param(
+        10.0, "Hz", 0.0, 50.0, "LANDING_TARGET to the autopilot while a target is tracked (0: off)"
+    )
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,10 @@ perception:
     type: blob
   depth:
     method: fusion
+  tracking:
+    # The blob detector also fires on static hole-like distractors (marker dots, plug remnants):
+    # each becomes a track of its own, so keep room for the real target among them.
+    max_tracks: 16
 control:
   auto_engage: true
   plan:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -42,6 +43,19 @@ async def test_daemon_sees_the_hole_at_its_true_position(tmp_path):
     assert sensors["rgb"]["received"] > 5 and sensors["tof"]["received"] > 5
     # Hovering 1.5 m up, facing north, 3 m from the wall: the hole (2.99 m north, 1.5 m up) sits about
     # 2.54 m ahead of the camera (0.45 m ahead of the body, 6 cm above it) and close to its axis.
+    # The tracker keeps a confirmed track on the hole in the world (2.99 m north, 1.5 m up), from the
+    # blob detections with their outliers (hole-like distractors get tracks of their own, as they
+    # would in the thesis's lab), and streams the selected one to the autopilot as LANDING_TARGET.
+    tracking = daemon.find("tracking")[-1]
+    on_hole = [
+        t
+        for t in tracking["tracks"]
+        if t["confirmed"] and math.dist(t["p_world_ned_m"], (2.99, 0.0, -1.5)) < 0.10
+    ]
+    assert on_hole, json.dumps(tracking)
+    assert tracking["landing_targets_sent"] > 10
+    sim_rx = sim.find("sim stopped")[0]["status"]["rx"]
+    assert sim_rx.get("LANDING_TARGET", 0) > 10, sim_rx
     candidates = [p for r in reports[-2:] for p in r["latest_valid_p_cam_m"]]
     best = min(candidates, key=lambda p: math.dist(p, (0.0, 0.06, 2.54)), default=None)
     assert best is not None and math.dist(best, (0.0, 0.06, 2.54)) < 0.15, (candidates, reports)
