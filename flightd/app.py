@@ -29,6 +29,8 @@ from flightd.link.signing import SigningConfig, UnsignedPolicy, load_key
 from flightd.log import get_logger
 from flightd.msgs import SetpointKind
 from flightd.notify import LoopWatchdog, SystemdNotifier
+from flightd.operator.params import ParamTable
+from flightd.operator.server import OperatorServer, OperatorServerConfig
 from flightd.perception.camera import KannalaBrandtCamera
 from flightd.perception.depth import DepthFusion, NormalEstimation
 from flightd.perception.detector import make_detector
@@ -124,6 +126,7 @@ class App:
     perception: PerceptionTask | None = None
     recorder: RecorderTask | None = None
     tracking: TrackingTask | None = None
+    operator: OperatorServer | None = None
 
     async def _wait_autopilot(self) -> bool:
         try:
@@ -170,6 +173,8 @@ class App:
     async def run(self, shutdown_trigger: Callable[[], Coroutine[Any, Any, object]]) -> None:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         await self.link.start()
+        if self.operator is not None:
+            await self.operator.start()  # binds now: a port clash refuses start-up
         if self.recorder is not None and self.profile.record.autostart:
             self.recorder.start()
         self.notifier.ready(f"waiting for autopilot on {self.profile.autopilot.url}")
@@ -184,6 +189,8 @@ class App:
                     extras.append(tg.create_task(self.perception.run(), name="perception"))
                 if self.tracking is not None:
                     extras.append(tg.create_task(self.tracking.run(), name="tracking"))
+                if self.operator is not None:
+                    extras.append(tg.create_task(self.operator.run(), name="operator link"))
                 stopper = tg.create_task(shutdown_trigger(), name="shutdown trigger")
                 # SIGTERM must work while we still wait for the autopilot, too.
                 heard = tg.create_task(self._wait_autopilot(), name="wait for autopilot")
@@ -209,6 +216,8 @@ class App:
                 await self.recorder.stop()
             with contextlib.suppress(Exception):
                 await self.link.close()
+            if self.operator is not None:
+                await self.operator.close()
             log.info("stopped", link=self.link.status(), control=self.control.status())
 
 
@@ -242,7 +251,58 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
             p.landing_target_rate_hz,
             math.radians(profile.servo.initial_angle_deg),
         )
-    return App(profile, bus, clock, link, control, SystemdNotifier(), sensors, perception, recorder, tracking)
+    operator = make_operator(profile, bus, clock, control, recorder) if profile.operator.enabled else None
+    return App(
+        profile,
+        bus,
+        clock,
+        link,
+        control,
+        SystemdNotifier(),
+        sensors,
+        perception,
+        recorder,
+        tracking,
+        operator,
+    )
+
+
+def make_operator(
+    profile: Profile, bus: Bus, clock: LinkClock, control: ControlTask, recorder: RecorderTask
+) -> OperatorServer:
+    """The operator link. PARAM_SETs of control values reach the running core at once; record
+    start/stop drive the recorder."""
+    op = profile.operator
+    signing = None
+    if op.signing.key_file:
+        signing = SigningConfig(
+            key=load_key(op.signing.key_file),  # SigningError (start-up refused) if others can read it
+            link_id=op.signing.link_id,
+            sign_outgoing=op.signing.sign_outgoing,
+        )
+    params = ParamTable(profile)
+
+    def retune(key: str, value: Any) -> None:
+        if key.startswith("control."):
+            control.core.cfg = core_config(params.config)
+
+    params.on_change(retune)
+
+    def record(extra: dict[str, Any]) -> object:
+        if extra["record"]:
+            recorder.start()
+            return None
+        return recorder.stop()
+
+    cfg = OperatorServerConfig(
+        url=op.url,
+        system_id=profile.autopilot.system_id,
+        component_id=profile.autopilot.component_id,
+        signing=signing,
+        allowed_system_ids=tuple(op.allowed_system_ids),
+        telemetry_rate_hz=op.telemetry_rate_hz,
+    )
+    return OperatorServer(cfg, params, bus, clock.now_s, handlers={"record": record})
 
 
 def camera_model(profile: Profile) -> KannalaBrandtCamera:

@@ -173,6 +173,19 @@ class RecordSection:
 
 
 @dataclass(frozen=True)
+class OperatorSection:
+    enabled: bool = param(
+        False, doc="serve the operator link (PARAM, COMMAND_LONG, status) for GCS / flightctl"
+    )
+    url: str = param("udpin:127.0.0.1:14560", doc="operator link URL (udpin/udpout/tcp/tcpin/serial)")
+    telemetry_rate_hz: float = param(4.0, "Hz", 0.5, 50.0, "NAMED_VALUE_FLOAT telemetry rate")
+    allowed_system_ids: list[int] = param(
+        [255], "", 1, 255, "system ids that may set parameters and send commands when signing is on"
+    )
+    signing: SigningSection = section(SigningSection)
+
+
+@dataclass(frozen=True)
 class LogSection:
     level: str = param("info", doc="log level", choices=("debug", "info", "warning", "error"))
     json: bool | None = param(None, doc="JSON lines; unset = JSON unless on a terminal")
@@ -188,6 +201,7 @@ class Profile:
     sensors: SensorsSection = section(SensorsSection, "camera and ToF backends")
     perception: PerceptionSection = section(PerceptionSection, "detector, depth fusion, rig geometry")
     record: RecordSection = section(RecordSection, "flight recorder")
+    operator: OperatorSection = section(OperatorSection, "operator link: parameters, commands, status")
     log: LogSection = section(LogSection)
 
 

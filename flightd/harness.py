@@ -83,7 +83,9 @@ class Proc:
                 break
             await asyncio.sleep(0.05)
         tail = "\n".join(self.lines[-30:])
-        raise TimeoutError(f"{self.name}: {event!r} seen {len(self.find(event))} < {count} times; last output:\n{tail}")
+        raise TimeoutError(
+            f"{self.name}: {event!r} seen {len(self.find(event))} < {count} times; last output:\n{tail}"
+        )
 
     async def stop(self, sig: int = signal.SIGTERM) -> int:
         if self.proc.returncode is None:
@@ -125,10 +127,11 @@ async def spawn(name: str, args: Sequence[str], env: dict[str, str] | None = Non
 class SitlPorts:
     offboard: int
     gcs: int
+    operator: int = 0  # flightd's operator link; 0 = the profile's
 
     @staticmethod
     def pick() -> SitlPorts:
-        return SitlPorts(free_udp_port(), free_udp_port())
+        return SitlPorts(free_udp_port(), free_udp_port(), free_udp_port())
 
 
 async def start_sim(
@@ -170,6 +173,8 @@ async def start_daemon(
     ports: SitlPorts, *, profile: str = "profiles/sitl.yaml", overrides: Sequence[str] = ()
 ) -> Proc:
     args = ["run", "--profile", profile, "--set", f"autopilot.url=udpin:{LOOPBACK}:{ports.offboard}"]
+    if ports.operator:
+        args += ["--set", f"operator.url=udpin:{LOOPBACK}:{ports.operator}"]
     for o in overrides:
         args += ["--set", o]
     return await spawn("daemon", args)

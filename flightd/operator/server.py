@@ -1,0 +1,402 @@
+"""The operator link: flightd as a MAVLink component (MAV_TYPE_ONBOARD_CONTROLLER, component 191)
+on its own URL, for MAVProxy, QGroundControl and flightctl.
+
+Subscribes: control_state (ControlState), odometry (Odometry), detections (Detections).
+Publishes: operator_commands (queue of OperatorCommand).
+
+On the wire:
+- PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE (param_index, param_count) from
+  a ParamTable. A refused PARAM_SET is answered with a STATUSTEXT saying why, then the PARAM_VALUE
+  of the unchanged value (what the parameter protocol prescribes for a failed set).
+- COMMAND_LONG -> COMMAND_ACK (see flightd.operator.commands for the ids); accepted commands go on
+  the operator_commands queue, or to a handler given for them (`handlers={"record": ...}`);
+  denied and failed ones also get a STATUSTEXT (UNSUPPORTED ones only the ACK: ground stations
+  probe with commands a companion does not implement).
+- HEARTBEAT at 1 Hz, custom_mode = index of the control mode in msgs.ControlMode (IDLE 0,
+  ENTERING 1, ACTIVE 2, HOLD 3, DONE 4); STATUSTEXT on every control-mode change.
+- NAMED_VALUE_FLOAT telemetry at `telemetry_rate_hz`: see TELEMETRY_NAMES.
+
+Signing: when a key is configured, every outgoing frame is signed and frames whose signature fails
+are dropped by the codec. Unsigned reads (heartbeats, parameter reads) are accepted so a parameter
+screen can show values, but PARAM_SET and COMMAND_LONG must be signed and come from a system id in
+`allowed_system_ids`; anything else is refused and counted (`status()["refused_unsigned"]`,
+`["refused_sysid"]`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import inspect
+import struct
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from flightd.bus import Bus
+from flightd.link.codec import MavCodec, MAVLinkMessage
+from flightd.link.signing import SigningConfig, UnsignedPolicy
+from flightd.link.transport import Transport, make_transport
+from flightd.link.url import parse_url
+from flightd.log import get_logger
+from flightd.msgs import ControlMode, ControlState, Detections, Odometry, OperatorCommand
+from flightd.operator.commands import (
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED,
+    MAV_RESULT_UNSUPPORTED,
+    RESULT_NAMES,
+    interpret,
+)
+from flightd.operator.params import ParamInfo, ParamTable, wire_value
+
+log = get_logger("flightd.operator")
+
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_SEVERITY_ERROR = 3
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_NOTICE = 5
+MAV_SEVERITY_INFO = 6
+STATUSTEXT_MAX_CHARS = 50  # STATUSTEXT.text is char[50]
+
+# MAVFTP (FILE_TRANSFER_PROTOCOL payload): a 12-byte header, then data.
+FTP_HEADER_LEN = 12
+FTP_PAYLOAD_LEN = 251
+FTP_OP_OPEN_FILE_RO = 4
+FTP_OP_NAK = 129
+FTP_ERR_UNKNOWN_COMMAND = 7
+FTP_ERR_FILE_NOT_FOUND = 10
+
+HEARTBEAT_PERIOD_S = 1.0  # MAVLink heartbeat convention: 1 Hz; GCSs drop a component after ~3 s
+
+CONTROL_MODES = list(ControlMode)
+
+CommandHandler = Callable[[dict[str, Any]], object]  # gets the command's parameters by name
+
+# NAMED_VALUE_FLOAT names (at most 10 characters) and what they carry.
+TELEMETRY_NAMES = {
+    "ctl_mode": "control mode index (as HEARTBEAT custom_mode)",
+    "loop_hz": "control loop rate, Hz",
+    "step_idx": "plan step index, -1 when none",
+    "pos_n_m": "vehicle position north, m (world NED)",
+    "pos_e_m": "vehicle position east, m (world NED)",
+    "pos_d_m": "vehicle position down, m (world NED)",
+    "det_n": "detections in the latest frame",
+    "det_ms": "detector latency of the latest frame, ms",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class OperatorServerConfig:
+    url: str  # e.g. udpin:127.0.0.1:14560
+    system_id: int  # flightd shares the vehicle's system id
+    component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER
+    signing: SigningConfig | None = None
+    allowed_system_ids: tuple[int, ...] = (255,)  # ground stations allowed to write when signing is on
+    telemetry_rate_hz: float = 4.0
+
+
+def mode_index(mode: ControlMode) -> int:
+    """HEARTBEAT custom_mode for a control mode."""
+    return CONTROL_MODES.index(mode)
+
+
+class OperatorServer:
+    """The async shell around ParamTable and commands.interpret on one MAVLink link."""
+
+    INPUTS = (ControlState, Odometry, Detections)
+    OUTPUTS = (OperatorCommand,)
+
+    def __init__(
+        self,
+        config: OperatorServerConfig,
+        params: ParamTable,
+        bus: Bus,
+        now_s: Callable[[], float],
+        *,
+        handlers: Mapping[str, CommandHandler] | None = None,
+    ) -> None:
+        self.config = config
+        self.params = params
+        self.now_s = now_s
+        # Commands run here rather than queued, by operator word ("record"); a handler returning an
+        # awaitable runs as a task (kept so it is not collected mid-way).
+        self.handlers = dict(handlers or {})
+        self._handler_tasks: set[asyncio.Task[Any]] = set()
+        self.commands = bus.queue("operator_commands")
+        self.t_state = bus.topic("control_state", ControlState)
+        self.t_odometry = bus.topic("odometry", Odometry)
+        self.t_detections = bus.topic("detections", Detections)
+        signing = config.signing
+        if signing is not None:
+            # Reads stay open; writes are checked per message in _write_allowed.
+            signing = dataclasses.replace(signing, unsigned=UnsignedPolicy.ACCEPT)
+        self.codec = MavCodec(config.system_id, config.component_id, signing)
+        self.url = parse_url(config.url)
+        self.transport: Transport = make_transport(self.url, self._on_bytes)
+        self._t0_s = time.monotonic()
+        self._mode: ControlMode | None = None
+        self._sources: set[tuple[int, int]] = set()  # (system, component) heard on this link
+        self.counts = {
+            "param_requests": 0,
+            "param_sets": 0,
+            "param_refused": 0,
+            "commands": 0,
+            "commands_refused": 0,
+            "refused_unsigned": 0,
+            "refused_sysid": 0,
+        }
+
+    # --- life cycle -----------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Open the link (binds udpin / tcpin at once, so a port clash fails start-up loudly)."""
+        await self.transport.start()
+        log.info("operator link open", url=str(self.url), params=len(self.params))
+
+    async def run(self) -> None:
+        """Heartbeat, telemetry and state-change announcements until cancelled; start() first."""
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._heartbeat_loop(), name="operator heartbeat")
+                tg.create_task(self._telemetry_loop(), name="operator telemetry")
+                tg.create_task(self._state_loop(), name="operator statustext")
+        finally:
+            await self.close()
+
+    async def close(self) -> None:
+        with contextlib.suppress(Exception):
+            await self.transport.close()
+
+    async def _heartbeat_loop(self) -> None:
+        while True:
+            self.send_heartbeat()
+            await asyncio.sleep(HEARTBEAT_PERIOD_S)  # wall clock: the convention is the GCS's
+
+    async def _telemetry_loop(self) -> None:
+        period_s = 1.0 / self.config.telemetry_rate_hz
+        while True:
+            await asyncio.sleep(period_s)
+            self.send_telemetry()
+
+    async def _state_loop(self) -> None:
+        sub = self.t_state.subscribe()
+        while True:
+            st = await sub.next()
+            if st.mode is not self._mode:
+                self._mode = st.mode
+                self.statustext(MAV_SEVERITY_NOTICE, f"flightd {st.mode}: {st.reason}")
+                self.send_heartbeat()  # the new custom_mode at once, not up to a second later
+
+    # --- outgoing -------------------------------------------------------------------------------
+
+    def _send(self, msg: MAVLinkMessage) -> None:
+        self.transport.send(self.codec.encode(msg))
+
+    def _time_boot_ms(self) -> int:
+        return int((time.monotonic() - self._t0_s) * 1000) & 0xFFFFFFFF
+
+    def send_heartbeat(self) -> None:
+        st = self.t_state.latest()
+        mode = st.mode if st is not None else ControlMode.IDLE
+        active = mode in (ControlMode.ENTERING, ControlMode.ACTIVE, ControlMode.HOLD)
+        self._send(
+            self.codec.mav.heartbeat_encode(
+                MAV_TYPE_ONBOARD_CONTROLLER,
+                MAV_AUTOPILOT_INVALID,
+                MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                mode_index(mode),
+                MAV_STATE_ACTIVE if active else MAV_STATE_STANDBY,
+            )
+        )
+
+    def statustext(self, severity: int, text: str) -> None:
+        log.info("operator statustext", text=text)
+        self._send(self.codec.mav.statustext_encode(severity, text[:STATUSTEXT_MAX_CHARS].encode()))
+
+    def telemetry(self) -> dict[str, float]:
+        """The values send_telemetry() puts on the wire, from the latest bus messages."""
+        out: dict[str, float] = {}
+        st = self.t_state.latest()
+        out["ctl_mode"] = float(mode_index(st.mode if st is not None else ControlMode.IDLE))
+        if st is not None:
+            out["loop_hz"] = st.loop_rate_hz
+            out["step_idx"] = float(st.step_index)
+        odom = self.t_odometry.latest()
+        if odom is not None:
+            out["pos_n_m"], out["pos_e_m"], out["pos_d_m"] = odom.p_ned_m
+        det = self.t_detections.latest()
+        if det is not None:
+            out["det_n"] = float(len(det.items))
+            out["det_ms"] = det.latency_s * 1000.0
+        return out
+
+    def send_telemetry(self) -> None:
+        t_ms = self._time_boot_ms()
+        for name, value in self.telemetry().items():
+            self._send(self.codec.mav.named_value_float_encode(t_ms, name.encode(), float(value)))
+
+    def _send_param(self, info: ParamInfo) -> None:
+        index = self.params.index(info.name)
+        assert index is not None
+        value = wire_value(info, self.params.get(info.name))
+        self._send(
+            self.codec.mav.param_value_encode(
+                info.name.encode(), value, info.mav_type, len(self.params), index
+            )
+        )
+
+    # --- incoming -------------------------------------------------------------------------------
+
+    def _on_bytes(self, data: bytes, peer: Any) -> None:
+        stream = None if self.transport.datagram else peer
+        for m in self.codec.decode(data, datagram=self.transport.datagram, stream=stream):
+            self.handle(m)
+
+    def _for_us(self, m: MAVLinkMessage) -> bool:
+        return int(m.target_system) in (0, self.config.system_id) and int(m.target_component) in (
+            0,
+            self.config.component_id,
+        )
+
+    def handle(self, m: MAVLinkMessage) -> None:
+        """Answer one decoded message (all replies are sent before this returns)."""
+        t = m.get_type()
+        source = (m.get_srcSystem(), m.get_srcComponent())
+        if source not in self._sources:
+            # A ground station just heard from learns who we are now, not up to a second later.
+            self._sources.add(source)
+            self.send_heartbeat()
+        if t == "PARAM_REQUEST_LIST" and self._for_us(m):
+            self.counts["param_requests"] += 1
+            for each in self.params:
+                self._send_param(each)
+        elif t == "PARAM_REQUEST_READ" and self._for_us(m):
+            self.counts["param_requests"] += 1
+            index = int(m.param_index)
+            found = self.params.at(index) if index >= 0 else self.params.info(_param_id(m.param_id))
+            if found is not None:
+                self._send_param(found)
+            # An unknown name or index gets no answer: the protocol's clients time out and report it.
+        elif t == "PARAM_SET" and self._for_us(m):
+            self._param_set(m)
+        elif t == "COMMAND_LONG" and self._for_us(m):
+            self._command_long(m)
+        elif t == "FILE_TRANSFER_PROTOCOL" and self._for_us(m):
+            self._ftp_nak(m)
+
+    def _ftp_nak(self, m: MAVLinkMessage) -> None:
+        """Refuse every MAVFTP request at once. MAVProxy fetches parameters by FTP first and falls
+        back to PARAM_REQUEST_LIST only after a timeout, unless the open is refused."""
+        header = bytes(m.payload[:FTP_HEADER_LEN])
+        if len(header) < FTP_HEADER_LEN:
+            return
+        seq, session, opcode = struct.unpack_from("<HBB", header)
+        error = FTP_ERR_FILE_NOT_FOUND if opcode == FTP_OP_OPEN_FILE_RO else FTP_ERR_UNKNOWN_COMMAND
+        reply = struct.pack("<HBBBBBBIB", (seq + 1) & 0xFFFF, session, FTP_OP_NAK, 1, opcode, 0, 0, 0, error)
+        payload = list(reply) + [0] * (FTP_PAYLOAD_LEN - len(reply))
+        self._send(
+            self.codec.mav.file_transfer_protocol_encode(0, m.get_srcSystem(), m.get_srcComponent(), payload)
+        )
+
+    def _write_allowed(self, m: MAVLinkMessage) -> str:
+        """ "" when this PARAM_SET / COMMAND_LONG may act, else why not (counted)."""
+        if self.config.signing is None:
+            return ""
+        if not m.get_signed():
+            self.counts["refused_unsigned"] += 1
+            return "unsigned"
+        if m.get_srcSystem() not in self.config.allowed_system_ids:
+            self.counts["refused_sysid"] += 1
+            return f"sysid {m.get_srcSystem()} not allowed"
+        return ""
+
+    def _param_set(self, m: MAVLinkMessage) -> None:
+        self.counts["param_sets"] += 1
+        name = _param_id(m.param_id)
+        info = self.params.info(name)
+        if info is None:
+            self.counts["param_refused"] += 1
+            self.statustext(MAV_SEVERITY_WARNING, f"no param {name}")
+            return  # nothing to echo: the client's wait for this name's PARAM_VALUE fails
+        denied = self._write_allowed(m)
+        if denied:
+            ok, reason = False, f"{name} refused: {denied}"
+        else:
+            ok, reason = self.params.set(name, float(m.param_value))
+        if ok:
+            log.info("parameter set", name=name, key=info.key, value=self.params.get(name))
+        else:
+            self.counts["param_refused"] += 1
+            log.warning("parameter refused", name=name, reason=reason)
+            self.statustext(MAV_SEVERITY_WARNING, reason)
+        self._send_param(info)
+
+    def _command_long(self, m: MAVLinkMessage) -> None:
+        self.counts["commands"] += 1
+        cmd_id = int(m.command)
+        denied = self._write_allowed(m)
+        if denied:
+            result, text = MAV_RESULT_DENIED, f"command {cmd_id} refused: {denied}"
+            decision = None
+        else:
+            params = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
+            decision = interpret(
+                cmd_id, params, self.now_s(), source=f"mavlink:{m.get_srcSystem()}", local=self.handlers
+            )
+            result, text = decision.result, decision.text
+            if decision.accepted and decision.command is None:
+                result, text = self._run_handler(decision.name, decision.extra)
+        if decision is not None and result == MAV_RESULT_ACCEPTED:
+            if decision.command is not None:
+                self.commands.put(decision.command)
+            log.info("operator command", command=decision.name, extra=decision.extra)
+        else:
+            self.counts["commands_refused"] += 1
+            if result == MAV_RESULT_UNSUPPORTED:
+                # The ACK alone answers a ground station probing what we support.
+                log.debug("operator command unsupported", command=cmd_id)
+            else:
+                log.warning("operator command refused", command=cmd_id, result=RESULT_NAMES.get(result))
+                self.statustext(MAV_SEVERITY_WARNING, text)
+        self._send(
+            self.codec.mav.command_ack_encode(cmd_id, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+        )
+
+    def _run_handler(self, name: str, extra: dict[str, Any]) -> tuple[int, str]:
+        try:
+            out = self.handlers[name](extra)
+        except Exception as e:  # the operator hears why; the link keeps serving
+            return MAV_RESULT_FAILED, f"{name} failed: {e}"
+        if inspect.isawaitable(out):
+            task = asyncio.ensure_future(out)
+            self._handler_tasks.add(task)
+            task.add_done_callback(self._handler_done)
+        return MAV_RESULT_ACCEPTED, ""
+
+    def _handler_done(self, task: asyncio.Future[Any]) -> None:
+        self._handler_tasks.discard(task)  # type: ignore[arg-type]
+        if not task.cancelled() and task.exception() is not None:
+            self.statustext(MAV_SEVERITY_ERROR, f"command failed: {task.exception()}")
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "url": str(self.url),
+            "params": len(self.params),
+            **self.counts,
+            "link": self.codec.stats.as_dict(),
+        }
+
+
+def _param_id(raw: Any) -> str:
+    """PARAM_*.param_id as text: char[16], NUL-padded or not, bytes or str depending on pymavlink."""
+    if isinstance(raw, bytes | bytearray):
+        raw = bytes(raw).decode("ascii", "replace")
+    return str(raw).split("\x00", 1)[0].strip()
