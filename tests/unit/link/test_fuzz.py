@@ -182,14 +182,19 @@ class Rig:
 
     def recovered_ids(self) -> tuple[list[int], int]:
         """Ids of the good frames that came out, in order, and the number of decoded frames that
-        are not good frames (phantoms: junk that happened to pass every check)."""
+        are not good frames (phantoms: junk that happened to pass every check).
+
+        An intact frame of the junk's own base sender is not a phantom: that sender holds the key,
+        so when mutation left one of its frames whole (a flip in an earlier frame of a datagram, say),
+        accepting it is right."""
         ids, phantoms = [], 0
         for m in self.decoded:
-            i = self.good.by_bytes.get(bytes(m.get_msgbuf()))
-            if i is None:
-                phantoms += 1
-            else:
+            buf = bytes(m.get_msgbuf())
+            i = self.good.by_bytes.get(buf)
+            if i is not None:
                 ids.append(i)
+            elif buf not in self.junk.base.by_bytes:
+                phantoms += 1
         return ids, phantoms
 
 
