@@ -29,7 +29,9 @@ A and the wall coordinates p(u) come from ray casting every pixel's ray (the cac
 the wall; D, S and p(u) are smooth and are evaluated exactly on coarse nodes, then bilinearly
 interpolated (`render.upsample_nodes`); the albedo texture is sampled with cv2.remap from a
 baked, mip-mapped wall texture. Targets and distractors are ray-cast analytically, supersampled,
-inside their pixel boxes only. Motion blur: the image displacement of the point seen at each
+inside their pixel boxes only; a ray into a hole meets its bottom or its side wall, whose brightness
+can fall linearly with depth (`hole_wall_opening_albedo`: room light reaching into the hole, so an
+oblique view sees a bright upper wall and only a dark crescent). Motion blur: the image displacement of the point seen at each
 node between the start and end of the exposure, p(t) = p - (v_c + w x p) t for |t| <= T/2 in the
 camera frame, projected through the lens; the image is averaged along that streak
 (`render.motion_blur`). Then a Gaussian PSF (lens + demosaicing) widened by defocus,
@@ -142,7 +144,15 @@ class TargetConfig:
     block_albedo: float = param(0.88, "", 0.0, 1.0, "albedo of the (white, 3D-printed) block")
     block_gloss: float = param(0.25, "", 0.0, 2.0, "specular reflectance of the block")
     hole_albedo: float = param(0.05, "", 0.0, 1.0, "brightness of the hole bottom (shading included)")
-    hole_wall_albedo: float = param(0.12, "", 0.0, 1.0, "brightness of the hole's side wall")
+    hole_wall_albedo: float = param(0.12, "", 0.0, 1.0, "brightness of the hole's side wall (at the bottom)")
+    hole_wall_opening_albedo: float = param(
+        0.0,
+        "",
+        0.0,
+        1.0,
+        "brightness of the side wall at the opening, falling linearly with depth to hole_wall_albedo "
+        "(room light reaching into the hole; a white print is bright near its edge); 0: uniform",
+    )
     rim_width_m: float = param(
         0.0, "m", 0.0, 0.02, "darker ring round the hole on the face (chamfer, wear); 0: none"
     )
@@ -654,6 +664,22 @@ def _block_hits(
     return t_box, face, hit, in_hole, bottom, t_bot
 
 
+def _side_wall_depth_fraction(b: _Block, c_b: F64, d: F64, t_face: F64) -> F64:
+    """Where rays entering the hole at t_face meet its side wall: depth below the face / hole depth, in [0, 1].
+
+    Inside the cylinder p(s) = q + s d_xy with q the entry point relative to the hole axis; the wall
+    is |p(s)| = r, the larger root of |d_xy|^2 s^2 + 2 (q . d_xy) s + |q|^2 - r^2 = 0 (|q| < r).
+    Rays that see the bottom come out at 1 or beyond (clipped); callers use it on side-wall rays.
+    """
+    qx = c_b[0] + t_face * d[0] - b.hole_xy_m[0]
+    qy = c_b[1] + t_face * d[1] - b.hole_xy_m[1]
+    a = np.maximum(d[0] * d[0] + d[1] * d[1], 1e-18)
+    bq = qx * d[0] + qy * d[1]
+    cq = np.minimum(qx * qx + qy * qy - b.hole_r_m**2, 0.0)
+    s = (-bq + np.sqrt(bq * bq - a * cq)) / a
+    return np.clip(s * np.abs(d[2]) / b.hole_depth_m, 0.0, 1.0)
+
+
 def _paper_hits(b: _Block, c_b: F64, d: F64) -> tuple[NDArray[np.bool_], F64]:
     """Rays meeting the paper cut-out of a masked target (plane just in front of the block face)."""
     t_m = render.ray_plane_z(c_b, d, -b.thickness_m - 2e-4)
@@ -1067,7 +1093,7 @@ class Scene:
             bg_a = flat_a[pix][:, None]
             bg_g = flat_g[pix][:, None]
 
-            _, face, hit, in_hole, bottom, _ = _block_hits(b, c_b, d)
+            t_box, face, hit, in_hole, bottom, _ = _block_hits(b, c_b, d)
             front = hit & (face == 2)
             side = hit & (face != 2)
             # side faces: the one the ray enters through faces -sign(d); shade by n . l relative to the wall's
@@ -1082,7 +1108,12 @@ class Scene:
                     front & (rx * rx + ry * ry < (b.hole_r_m + tc.rim_width_m) ** 2), tc.rim_albedo, val_a
                 )
             val_a = np.where(side, tc.block_albedo * side_factor, val_a)
-            val_a = np.where(in_hole, np.where(bottom, tc.hole_albedo, tc.hole_wall_albedo), val_a)
+            wall_a: F64 | float = tc.hole_wall_albedo
+            if tc.hole_wall_opening_albedo > 0.0:
+                wall_a = tc.hole_wall_albedo + (tc.hole_wall_opening_albedo - tc.hole_wall_albedo) * (
+                    1.0 - _side_wall_depth_fraction(b, c_b, d, t_box)
+                )
+            val_a = np.where(in_hole, np.where(bottom, tc.hole_albedo, wall_a), val_a)
             val_g = np.where(hit, tc.block_gloss, bg_g)
             val_g = np.where(in_hole, 0.0, val_g)
 

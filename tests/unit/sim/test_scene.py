@@ -192,6 +192,35 @@ def test_hole_rim_darkens_a_ring_round_the_hole() -> None:
     )  # face unchanged
 
 
+def test_graded_hole_wall_brightens_an_oblique_view_but_not_the_bottom() -> None:
+    base = {"camera": QUIET_CAMERA, "lighting": STILL_LIGHT, "distractors": NO_DISTRACTORS}
+    scenes = [
+        Scene(
+            make_config(**base, targets=[{"hole_wall_opening_albedo": op, "hole_wall_albedo": 0.12}]),
+            seed=2,
+            camera=HALF_CAMERA,
+        )
+        for op in (0.0, 0.8)
+    ]
+    # head-on the bottom fills the opening's centre: unchanged by the wall's grading
+    head_on = [grey(s.render_rgb(s.view_of_target(0.5))[0]) for s in scenes]
+    t0 = scenes[0].render_rgb(scenes[0].view_of_target(0.5))[1].targets[0]
+    u, v = (round(c) for c in t0.uv_px)
+    assert head_on[1][v, u] == pytest.approx(head_on[0][v, u], abs=3)
+    # at 35 deg most of the opening shows side wall: brighter near the opening, a dark crescent left
+    oblique, face = [], []
+    for s in scenes:
+        image, truth = s.render_rgb(s.view_of_target(0.5, azimuth_deg=35.0))
+        t = truth.targets[0]
+        g = grey(image)
+        u, v = (round(c) for c in t.uv_px)
+        r = max(2, round(0.35 * t.hole_diameter_px))
+        oblique.append(g[v - r : v + r + 1, u - r : u + r + 1])
+        face.append(g[v, u + round(1.5 * t.hole_diameter_px)])
+    assert oblique[1].mean() > oblique[0].mean() + 15
+    assert oblique[1].min() < 0.7 * face[1]
+
+
 def test_two_targets_each_get_truth_and_a_dark_hole() -> None:
     targets = [{"position_m": [-0.15, 0.0]}, {"position_m": [0.2, 0.05], "rotation_deg": 30.0}]
     scene = Scene(
