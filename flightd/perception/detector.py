@@ -3,7 +3,7 @@
     detector:
       type: blob            # or onnx
       blob: {min_area_px2: 12, max_area_px2: 500}
-      onnx: {model_path: flightd/models/hole_yolo.onnx, input_size_px: [0, 0]  # 0: from the model (the shipped one is 720x960)}
+      onnx: {model_path: flightd/models/hole_yolo.onnx, input_size_px: [0, 0]}  # [0, 0]: from the model
 
 `make_detector(config)` looks `type` up in DETECTOR_TYPES, builds that core (BlobDetector or
 YoloDetector: pure, raising on bad input) and wraps it in a MeteredDetector, which is what a perception
