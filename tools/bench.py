@@ -96,6 +96,12 @@ def perception(args: argparse.Namespace) -> dict[str, Any]:
                 out[f"onnx_model_{size}"] = "YOLOv8n-shaped stand-in (random weights)"
             out[f"onnx_ms_{size}"] = median_ms(lambda d=det: d.find(frame), max(5, args.repeats // 4))
 
+    if model.exists():  # the shipped model at its own (static) input size
+        det = YoloDetector(YoloConfig(model_path=str(model)))
+        h, w = det.info.input_hw_px
+        out["onnx_shipped_input"] = f"{w}x{h}"
+        out["onnx_ms_shipped"] = median_ms(lambda: det.find(frame), max(5, args.repeats // 4))
+
     fusion = DepthFusion(profile.perception.depth.fusion, cam, rig)
     plane = NormalEstimation(profile.perception.depth.plane, cam, rig)
     out["fusion_ms"] = median_ms(lambda: fusion.fuse(tof, 0.0), args.repeats)
