@@ -114,6 +114,18 @@ def apply_T(T: ArrayLike, p: ArrayLike) -> FloatArray:
     return np.asarray(p, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
+def rot_from_quat(q: tuple[float, float, float, float]) -> FloatArray:
+    """Rotation matrix of a unit quaternion (w, x, y, z), Hamilton, body -> world."""
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
 def rot_axis_angle(axis: ArrayLike, angle_rad: float) -> FloatArray:
     """Rotation by `angle_rad` about `axis` (right-hand rule), Rodrigues: I + s K + (1 - c) K^2."""
     a = np.asarray(axis, dtype=np.float64)

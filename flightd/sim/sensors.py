@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from flightd.log import get_logger
-from flightd.perception.extrinsics import RigExtrinsics, make_T
+from flightd.perception.extrinsics import RigExtrinsics, make_T, rot_from_quat
 from flightd.schema import param
 from flightd.sensors.wire import FrameKind, encode_frame
 from flightd.sim.scene import Scene
@@ -42,17 +42,6 @@ class SensorStreamConfig:
     tof_rate_hz: float = param(30.0, "Hz", 0.5, 120.0, "ToF frame rate in sim time")
 
 
-def quat_to_R(q: tuple[float, float, float, float]) -> np.ndarray:
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 @dataclass(frozen=True, slots=True)
 class Snapshot:
     t_s: float
@@ -65,7 +54,7 @@ class Snapshot:
 
 def camera_pose(rig: RigExtrinsics, s: Snapshot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(T_world_cam, camera velocity in world NED, camera angular rate in the camera frame)."""
-    T_world_body = make_T(quat_to_R(s.q_wxyz), s.p_ned_m)
+    T_world_body = make_T(rot_from_quat(s.q_wxyz), s.p_ned_m)
     T_body_cam = rig.T_body_cam(s.tilt_rad)
     T_world_cam = T_world_body @ T_body_cam
     w_body = np.asarray(s.w_frd_radps)
@@ -154,7 +143,7 @@ class SensorStreamer:
     ) -> list[tuple[FrameKind, int, float, np.ndarray, dict[str, Any]]]:
         out: list[tuple[FrameKind, int, float, np.ndarray, dict[str, Any]]] = []
         if tof_id:
-            T_world_tof = make_T(quat_to_R(s.q_wxyz), s.p_ned_m) @ self.rig.T_body_tof()
+            T_world_tof = make_T(rot_from_quat(s.q_wxyz), s.p_ned_m) @ self.rig.T_body_tof()
             out.append((FrameKind.TOF, tof_id, s.t_s, self.scene.render_tof(T_world_tof, s.t_s), {}))
         if cam_id:
             T_world_cam, v_world, w_cam = camera_pose(self.rig, s)

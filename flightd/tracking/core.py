@@ -88,6 +88,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from flightd.geometry import q_conj, q_from_rotvec, q_mul, q_normalized, q_rotate, q_to_rotvec
 from flightd.msgs import Detections3D, Odometry, Quat, Vec3
+from flightd.perception.extrinsics import rot_from_quat
 from flightd.schema import ConfigError, param
 
 FloatArray = NDArray[np.float64]
@@ -323,18 +324,6 @@ def kde_mode(points_m: ArrayLike, bandwidth_m: float) -> FloatArray:
         if moved < MEAN_SHIFT_TOL_M:
             break
     return m
-
-
-def _R(q: Quat) -> FloatArray:
-    """Rotation matrix of a unit quaternion (w, x, y, z), body -> world."""
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _finite(v: tuple[float, ...], n: int, bound: float = math.inf) -> bool:
@@ -618,7 +607,7 @@ class TargetTracker:
             n["no_pose_points"] += len(p_cam)
             return 0
         self._t_s = max(self._t_s, t_c)
-        R_wb = _R(pose.q_world_body)
+        R_wb = rot_from_quat(pose.q_world_body)
         p_w = (p_cam @ T[:3, :3].T + T[:3, 3]) @ R_wb.T + np.asarray(pose.p_world_m)
         range_m = np.linalg.norm(p_cam, axis=1)
         confirmed_before = n["confirming_points"]
@@ -895,7 +884,7 @@ class TargetTracker:
 
     def _p_cam(self, tr: _Track, pose: _Pose) -> FloatArray:
         assert self._T_cam_body is not None
-        p_body = _R(pose.q_world_body).T @ (tr.p_world_m - np.asarray(pose.p_world_m))  # eq. (1)
+        p_body = rot_from_quat(pose.q_world_body).T @ (tr.p_world_m - np.asarray(pose.p_world_m))  # eq. (1)
         return self._T_cam_body[:3, :3] @ p_body + self._T_cam_body[:3, 3]
 
     def _in_fov(self, p_cam: FloatArray) -> bool:
@@ -903,7 +892,7 @@ class TargetTracker:
         return z > 0.0 and abs(x) <= self._tan_half_h * z and abs(y) <= self._tan_half_v * z
 
     def _estimate(self, tr: _Track, t_s: float, pose: _Pose) -> TrackEstimate:
-        R_wb = _R(pose.q_world_body)
+        R_wb = rot_from_quat(pose.q_world_body)
         p_body = R_wb.T @ (tr.p_world_m - np.asarray(pose.p_world_m))  # eq. (1)
         v_body = R_wb.T @ np.asarray(pose.v_world_mps)
         v_app = rigid_body_velocity_frd(p_body, v_body, pose.w_frd_radps)  # eq. (2)
