@@ -190,6 +190,29 @@ def _convert(tp: Any, value: Any, meta: Mapping[str, Any], source: str, path: st
     return value
 
 
+def check_fields(obj: Any, prefix: str) -> None:
+    """The loader's per-field checks on an already-built flat config (direct construction in code
+    bypasses `load()`): choices, then for ranged fields a finite number, an integer where the
+    default is one, and the range. Messages read "<prefix>.<field> must be in [lo, hi] unit, is v"."""
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        choices = f.metadata.get("choices")
+        if choices and v not in choices:
+            raise ConfigError(f"{prefix}.{f.name} must be one of {list(choices)}, is {v!r}")
+        lo, hi = f.metadata.get("min"), f.metadata.get("max")
+        if lo is None and hi is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ConfigError(f"{prefix}.{f.name} must be a finite number, is {v!r}")
+        if isinstance(f.default, int) and not isinstance(f.default, bool) and not float(v).is_integer():
+            raise ConfigError(f"{prefix}.{f.name} must be an integer, is {v!r}")
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            unit = f" {f.metadata['unit']}" if f.metadata.get("unit") else ""
+            raise ConfigError(
+                f"{prefix}.{f.name} must be in [{_fmt(lo, '-inf')}, {_fmt(hi, '+inf')}]{unit}, is {v!r}"
+            )
+
+
 def _check_range(v: float, meta: Mapping[str, Any], where: str) -> None:
     lo, hi = meta.get("min"), meta.get("max")
     if (lo is not None and v < lo) or (hi is not None and v > hi):

@@ -54,12 +54,11 @@ policy weights, distance mode, reference and its rate, state-change events, refu
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import math
 from dataclasses import dataclass
 
-from flightd.schema import ConfigError, param
+from flightd.schema import ConfigError, check_fields, param
 from flightd.tracking.core import TargetState
 
 # --- states, reasons, commands -----------------------------------------------------------------------
@@ -266,15 +265,7 @@ class MissionConfig:
 
     def validate(self) -> None:
         """Field ranges (as the profile loader checks them, for direct construction), then cross checks."""
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            lo, hi = f.metadata.get("min"), f.metadata.get("max")
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ConfigError(f"mission.{f.name} must be a finite number, is {v!r}")
-            if (lo is not None and v < lo) or (hi is not None and v > hi):
-                raise ConfigError(
-                    f"mission.{f.name} must be in [{lo:g}, {hi:g}] {f.metadata['unit']}, is {v!r}"
-                )
+        check_fields(self, "mission")
         if not self.standoff_min_m <= self.standoff_m <= self.standoff_max_m:
             raise ConfigError(
                 f"mission.standoff_m must be in [standoff_min_m, standoff_max_m] = "

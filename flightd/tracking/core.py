@@ -74,7 +74,6 @@ ConfigError at construction, with the allowed range and the value.
 from __future__ import annotations
 
 import bisect
-import dataclasses
 import enum
 import math
 from collections import deque
@@ -89,7 +88,7 @@ from numpy.typing import ArrayLike, NDArray
 from flightd.geometry import q_conj, q_from_rotvec, q_mul, q_normalized, q_rotate, q_to_rotvec
 from flightd.msgs import Detections3D, Odometry, Quat, Vec3
 from flightd.perception.extrinsics import rot_from_quat
-from flightd.schema import ConfigError, param
+from flightd.schema import ConfigError, check_fields, param
 
 FloatArray = NDArray[np.float64]
 
@@ -202,21 +201,7 @@ class TrackerConfig:
 
     def validate(self) -> None:
         """Field ranges and choices (as the profile loader checks them), then the cross checks."""
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            choices = f.metadata.get("choices")
-            if choices and v not in choices:
-                raise ConfigError(f"tracking.{f.name} must be one of {list(choices)}, is {v!r}")
-            lo, hi = f.metadata.get("min"), f.metadata.get("max")
-            if lo is None or hi is None:
-                continue
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                raise ConfigError(f"tracking.{f.name} must be a finite number, is {v!r}")
-            if isinstance(f.default, int) and not float(v).is_integer():
-                raise ConfigError(f"tracking.{f.name} must be an integer, is {v!r}")
-            if not lo <= v <= hi:
-                unit = f" {f.metadata['unit']}" if f.metadata.get("unit") else ""
-                raise ConfigError(f"tracking.{f.name} must be in [{lo:g}, {hi:g}]{unit}, is {v!r}")
+        check_fields(self, "tracking")
         if self.pose_history_s < self.odometry_timeout_s:
             raise ConfigError(
                 f"tracking.pose_history_s ({self.pose_history_s}) must be at least "
