@@ -98,6 +98,11 @@ class PolicyInputs:
     down_body: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))  # world down in body
     ee_axis_body: FloatArray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))  # tip axis in body
     standoff_override_m: float | None = None  # the mission's current standoff, else the profile's
+    approach_speed_limit_mps: float = math.nan  # the mission's current approach speed, if lower
+    push_mps2: float = math.nan  # contact hold: press the tip onto the wall with this acceleration
+    p_ned_m: FloatArray | None = None  # (3,) vehicle position, world NED (hover's anchor)
+    R_ned_body: FloatArray | None = None  # (3, 3) attitude, body -> NED
+    owned_linear_body: FloatArray | None = None  # (3, 3) projector on the linear directions others own
 
 
 def down_in_body(q_wxyz: tuple[float, float, float, float]) -> FloatArray:
@@ -351,10 +356,18 @@ def distance_keeping(
     standoff = cfg.standoff_m
     if inp.standoff_override_m is not None and math.isfinite(inp.standoff_override_m):
         standoff = max(0.0, float(inp.standoff_override_m))
-    e_m = float(inp.wall_distance_m) - standoff
-    d_dot_ref = min(cfg.retreat_speed_mps, max(-cfg.approach_speed_mps, -e_m / cfg.time_constant_s))
     d_dot = float(n @ _vec(inp.v_body_mps))
     a = np.zeros(DIM)
+    if math.isfinite(inp.push_mps2):
+        # Contact hold: no distance reference (the tip is on the surface); damp the normal speed
+        # and press with a small constant preload so the seated peg stays seated.
+        a[:3] = (-cfg.kv_1ps * d_dot - max(0.0, float(inp.push_mps2))) * n
+        return _out(name, a, _linear_metric(np.outer(n, n), cfg.metric_gain))
+    e_m = float(inp.wall_distance_m) - standoff
+    approach = cfg.approach_speed_mps
+    if math.isfinite(inp.approach_speed_limit_mps):
+        approach = min(approach, max(0.0, float(inp.approach_speed_limit_mps)))
+    d_dot_ref = min(cfg.retreat_speed_mps, max(-approach, -e_m / cfg.time_constant_s))
     a[:3] = cfg.kv_1ps * (d_dot_ref - d_dot) * n
     return _out(name, a, _linear_metric(np.outer(n, n), cfg.metric_gain))
 
@@ -427,6 +440,65 @@ class IntegralAction:
         return _out(self.name, a, _linear_metric(P, cfg.metric_gain))
 
 
+@dataclass(frozen=True)
+class HoverConfig:
+    weight: float = param(1.0, "", 0.0, 100.0, "resolve weight w_i", tunable=True)
+    kp_1ps2: float = param(2.0, "1/s^2", 0.0, 100.0, "stiffness towards the hover anchor", tunable=True)
+    kd_1ps: float = param(2.5, "1/s", 0.0, 100.0, "damping of the vehicle's velocity", tunable=True)
+    metric_gain: float = param(1.0, "", 0.0, 1e4, "scale m of the metric m (I - O) on the free directions")
+    owned_threshold: float = param(
+        0.05, "", 0.0, 1.0, "a direction counts as owned by other policies above this metric eigenvalue"
+    )
+
+
+class PositionHold:
+    """Hover: hold the position in the linear directions no other policy owns (ACQUIRE, ABORT, DONE).
+
+    The anchor follows the vehicle along the owned directions (projector O from the other policies'
+    metrics), so when a policy lets go of a direction the vehicle holds where it is, not where the
+    anchor was set long ago. a = kp R^T (anchor - p) - kd v, metric m (I - O): no fight with owners.
+    """
+
+    def __init__(self, cfg: HoverConfig, name: str = "hover") -> None:
+        self.cfg = cfg
+        self.name = name
+        self.anchor_ned_m: FloatArray | None = None
+
+    def reset(self) -> None:
+        self.anchor_ned_m = None
+
+    def __call__(self, inp: PolicyInputs) -> PolicyOutput:
+        cfg = self.cfg
+        if not _finite(inp.p_ned_m, inp.R_ned_body, inp.v_body_mps):
+            return _idle(self.name, "no position")
+        p = _vec(inp.p_ned_m)  # type: ignore[arg-type]
+        R = np.asarray(inp.R_ned_body, dtype=np.float64).reshape(3, 3)
+        O_b = np.zeros((3, 3))
+        if inp.owned_linear_body is not None and _finite(inp.owned_linear_body):
+            O_b = np.asarray(inp.owned_linear_body, dtype=np.float64).reshape(3, 3)
+        if self.anchor_ned_m is None or not _finite(self.anchor_ned_m):
+            self.anchor_ned_m = p.copy()
+        O_w = R @ O_b @ R.T
+        self.anchor_ned_m = self.anchor_ned_m + O_w @ (p - self.anchor_ned_m)
+        free = np.eye(3) - O_b
+        a = np.zeros(DIM)
+        a[:3] = free @ (cfg.kp_1ps2 * (R.T @ (self.anchor_ned_m - p)) - cfg.kd_1ps * _vec(inp.v_body_mps))
+        return _out(self.name, a, _linear_metric(0.5 * (free + free.T), cfg.metric_gain))
+
+
+def owned_projector(outputs: Sequence[PolicyOutput], weights: Mapping[str, float], threshold: float) -> FloatArray:
+    """Projector onto the linear directions where the weighted metrics sum above `threshold`."""
+    S = np.zeros((3, 3))
+    for out in outputs:
+        M = np.asarray(out.M, dtype=np.float64)
+        w = float(weights.get(out.name, 1.0))
+        if M.shape == (DIM, DIM) and np.all(np.isfinite(M)) and math.isfinite(w) and w > 0.0:
+            S += w * M[:3, :3]
+    lam, V = np.linalg.eigh(0.5 * (S + S.T))
+    V_owned = V[:, lam > threshold]
+    return V_owned @ V_owned.T
+
+
 # --- registry and profile selection ------------------------------------------------------------------
 
 Policy = Callable[[PolicyInputs], PolicyOutput]
@@ -453,6 +525,7 @@ REGISTRY: dict[str, PolicySpec] = {
     "stabilisation": PolicySpec(StabilisationConfig, _pure(stabilisation), "roll about n level"),
     "damping": PolicySpec(DampingConfig, _pure(damping), "small damping on all axes"),
     "integral": PolicySpec(IntegralConfig, lambda cfg, name: IntegralAction(cfg, name), "static offsets"),
+    "hover": PolicySpec(HoverConfig, lambda cfg, name: PositionHold(cfg, name), "hold free directions"),
 }
 
 
@@ -472,6 +545,7 @@ class PoliciesConfig:
     stabilisation: StabilisationConfig = section(StabilisationConfig, "rotation about the wall normal")
     damping: DampingConfig = section(DampingConfig, "damping on all axes")
     integral: IntegralConfig = section(IntegralConfig, "integral action on wall-parallel offsets")
+    hover: HoverConfig = section(HoverConfig, "position hold in the directions no other policy owns")
 
     def validate(self) -> None:
         unknown = [p for p in self.enabled if p not in REGISTRY]

@@ -230,6 +230,28 @@ class MissionConfig:
         0.5,
         "measured distance within this of a reference counts as arrived (and as contact)",
     )
+    touch_tolerance_m: float = param(
+        0.03,
+        "m",
+        0.0,
+        0.5,
+        "a tip within contact_distance_m + this counts as touching without the contact switch; "
+        "with require_seated, as seated (peg in the hole)",
+    )
+    require_seated: bool = param(
+        False,
+        doc="CONTACT -> HOLD needs the tip seated by distance (in the hole), not only the contact "
+        "switch (which also fires on the block face around the hole)",
+    )
+    final_approach_distance_m: float = param(
+        0.0, "m", 0.0, 1.0, "below this tip-to-wall distance the final approach rules apply (0: off)"
+    )
+    final_approach_speed_mps: float = param(
+        0.01, "m/s", 0.001, 0.5, "reference speed of the final approach (settle before insertion)"
+    )
+    final_align_tolerance_m: float = param(
+        0.003, "m", 0.0005, 0.5, "alignment needed to move on during the final approach"
+    )
     contact_confirm_s: float = param(0.5, "s", 0.0, 10.0, "contact held this long before HOLD starts")
     contact_lost_timeout_s: float = param(
         0.3,
@@ -414,10 +436,19 @@ class MissionCore:
     def _aligned(self, inp: MissionInputs) -> bool:
         return self._usable(inp) and abs(inp.align_error_m) <= self.cfg.align_tolerance_m
 
-    def _touching(self, inp: MissionInputs) -> bool:
+    def _near(self, inp: MissionInputs) -> bool:
         d = inp.wall_distance_m
-        near = math.isfinite(d) and d <= self.cfg.contact_distance_m + self.cfg.distance_tolerance_m
-        return inp.contact or near
+        return math.isfinite(d) and d <= self.cfg.contact_distance_m + self.cfg.touch_tolerance_m
+
+    def _touching(self, inp: MissionInputs) -> bool:
+        return inp.contact or self._near(inp)
+
+    def _seated(self, inp: MissionInputs) -> bool:
+        return self._near(inp) if self.cfg.require_seated else self._touching(inp)
+
+    def _final(self) -> bool:
+        """In the final approach: the reference is at or below final_approach_distance_m."""
+        return self.distance_ref_m <= self.cfg.final_approach_distance_m and self.cfg.final_approach_distance_m > 0
 
     def _clamp_ref(self, d_m: float) -> float:
         return min(self.ref_max_m, max(self.ref_min_m, d_m))
@@ -653,15 +684,28 @@ class MissionCore:
         c = self.cfg
         d = inp.wall_distance_m
         pause = ""
-        if not self._aligned(inp):
-            pause = f"misaligned ({inp.align_error_m:.3f} m > {c.align_tolerance_m:g} m)"
-        elif d - self.distance_ref_m > c.approach_max_lead_m:
+        # The final approach starts once the reference has stopped at final_approach_distance_m and
+        # the tip has caught up with it; from there on: slower, and tighter alignment to move.
+        final_m = c.final_approach_distance_m
+        final = self._final()
+        tol = c.final_align_tolerance_m if final else c.align_tolerance_m
+        speed = c.final_approach_speed_mps if final else c.approach_speed_mps
+        lead = min(c.approach_max_lead_m, final_m) if final else c.approach_max_lead_m
+        if not (self._usable(inp) and abs(inp.align_error_m) <= tol):
+            pause = f"misaligned ({inp.align_error_m:.3f} m > {tol:g} m)"
+        elif d - self.distance_ref_m > lead:
             pause = f"vehicle lags the reference by {d - self.distance_ref_m:.2f} m"
+        elif not final and self.distance_ref_m <= final_m and d > final_m + c.distance_tolerance_m:
+            pause = f"final approach from {final_m:g} m (tip at {d:.3f} m)"
         rate = 0.0
         if not pause:
             before = self.distance_ref_m
-            self.distance_ref_m = max(c.contact_distance_m, before - c.approach_speed_mps * dt)
-            rate = -c.approach_speed_mps if self.distance_ref_m < before else 0.0
+            floor = c.contact_distance_m if final else max(c.contact_distance_m, final_m)
+            self.distance_ref_m = max(floor, before - speed * dt)
+            rate = -speed if self.distance_ref_m < before else 0.0
+        elif final and math.isfinite(d):
+            # Close to the hole a paused reference must not keep drawing the tip in: freeze it at the tip.
+            self.distance_ref_m = max(self.distance_ref_m, self._clamp_ref(min(d, final_m)))
         waiting = self._approach_progress(t, inp)
         return pause or waiting, DistanceMode.APPROACH, rate, bool(pause)
 
@@ -674,7 +718,12 @@ class MissionCore:
 
     def _contact_progress(self, t: float, inp: MissionInputs) -> str:
         c = self.cfg
-        if self._touching(inp):
+        if self.state is S.CONTACT and self._touching(inp) and not self._seated(inp):
+            # On the block face beside the hole: keep servoing under the preload until it drops in.
+            self._no_contact_since = None
+            self._contact_since = None
+            return "seated in the hole (touching, not seated)"
+        if self._seated(inp) if self.state is S.HOLD else self._touching(inp):
             self._no_contact_since = None
             if self._contact_since is None:
                 self._contact_since = t

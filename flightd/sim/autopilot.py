@@ -47,6 +47,7 @@ from flightd.link.modes import (
     px4_split_custom_mode,
 )
 from flightd.log import get_logger
+from flightd.sim.contact import WallContact
 from flightd.sim.scenario import (
     AutopilotConfig,
     Scenario,
@@ -255,6 +256,7 @@ class Autopilot:
         self.seed = scenario.seed if seed is None else seed
         self.vehicle = Vehicle(scenario.vehicle, scenario.wind, scenario.odometry, self.seed, contact_force)
         self.servo = ServoActuator(scenario.servo)
+        self.contact: WallContact | None = None  # set by attach_contact(): the tip touching the wall
         self.step_us = self.vehicle.step_us
         self.dt_s = self.vehicle.dt_s
         self.streams = [
@@ -335,6 +337,7 @@ class Autopilot:
             mavlink.MAVLINK_MSG_ID_VFR_HUD: self._msg_vfr_hud,
             mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._msg_position_target_local_ned,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._msg_autopilot_version,
+            mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: self._msg_ee_force,
         }
         self._handlers: dict[str, Callable[[MAVLinkMessage, int], list[Out]]] = {
             "HEARTBEAT": self._on_heartbeat,
@@ -402,6 +405,24 @@ class Autopilot:
             "landed": self.landed,
             "servo_angle_rad": self.servo.angle_rad,
             "wind_ned_mps": list(v.wind_ned_mps),
+        } | self._contact_truth()
+
+    def attach_contact(self, contact: WallContact) -> None:
+        """Let the end effector touch the wall: its force acts on the vehicle and is streamed."""
+        self.contact = contact
+        self.vehicle.contact_force = contact
+
+    def _contact_truth(self) -> dict[str, Any]:
+        if self.contact is None:
+            return {}
+        c = self.contact.truth()
+        return {
+            "tip_ned_m": [round(x, 5) for x in c.p_tip_ned_m],
+            "contact_force_n": round(c.force_n, 4),
+            "touching": c.touching,
+            "in_hole": c.in_hole,
+            "tip_lateral_error_m": round(c.lateral_error_m, 5) if math.isfinite(c.lateral_error_m) else None,
+            "hole_index": c.hole_index,
         }
 
     def status(self) -> dict[str, Any]:
@@ -1234,6 +1255,13 @@ class Autopilot:
         active = sum(1 << i for i, x in enumerate(o) if x)
         return mavlink.MAVLink_actuator_output_status_message(
             self.t_us, active, [float(x) for x in o] + [0.0] * 16
+        )
+
+    def _msg_ee_force(self) -> MAVLinkMessage | None:
+        if self.contact is None:
+            return None
+        return mavlink.MAVLink_named_value_float_message(
+            self._time_boot_ms(), b"EE_FORCE", float(self.contact.measured_force_n)
         )
 
     def _msg_vfr_hud(self) -> MAVLinkMessage:

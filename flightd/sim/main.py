@@ -21,6 +21,7 @@ from flightd.log import configure_logging, get_logger
 from flightd.perception.extrinsics import RigExtrinsics
 from flightd.schema import ConfigError
 from flightd.sim.autopilot import LINK_NAMES, Autopilot
+from flightd.sim.contact import WallContact
 from flightd.sim.scenario import Scenario, load_scenario
 from flightd.sim.scene import Scene
 from flightd.sim.sensors import SensorStreamer
@@ -140,6 +141,16 @@ async def _run(args: argparse.Namespace, scenario: Scenario, truth: TextIO | Non
             cfg = dataclasses.replace(cfg, enabled=True, port=args.sensor_port)
         scene = Scene(scenario.scene, seed=seed)
         sensors = SensorStreamer(scene, RigExtrinsics(scenario.rig), cfg, host=args.host)
+    if scenario.contact.enabled:
+        ap.attach_contact(
+            WallContact(
+                scenario.contact,
+                scenario.scene,
+                RigExtrinsics(scenario.rig),
+                lambda: ap.servo.angle_rad,
+                scenario.vehicle.mass_kg,
+            )
+        )
     server = SimServer(
         ap, links, speed=args.speed, truth_log=truth, duration_s=args.duration, sensors=sensors
     )

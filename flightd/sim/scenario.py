@@ -18,6 +18,7 @@ from pathlib import Path
 
 from flightd.perception.extrinsics import RigGeometry
 from flightd.schema import ConfigError, load, load_file, param, section
+from flightd.sim.contact import ContactConfig
 from flightd.sim.scene import SceneConfig
 from flightd.sim.sensors import SensorStreamConfig
 
@@ -185,6 +186,7 @@ class Scenario:
     servo: ServoConfig = section(ServoConfig, "arm tilt servo")
     autopilot: AutopilotConfig = section(AutopilotConfig, "PX4-like autopilot behaviour")
     sensors: SensorStreamConfig = section(SensorStreamConfig, "RGB + ToF rendering and streaming")
+    contact: ContactConfig = section(ContactConfig, "end-effector tip touching the wall, blocks and holes")
     scene: SceneConfig = section(SceneConfig, "wall, targets, distractors, lighting, camera and ToF models")
     rig: RigGeometry = section(RigGeometry, "camera arm and ToF mount (must match the daemon's profile)")
 

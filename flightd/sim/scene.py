@@ -693,6 +693,17 @@ def _paper_hits(b: _Block, c_b: F64, d: F64) -> tuple[NDArray[np.bool_], F64]:
 # --- the scene ------------------------------------------------------------------------------------
 
 
+def wall_frame(wall: WallConfig) -> F64:
+    """T_world_wall: z_W = facing direction (horizontal, into the wall), y_W = down, x_W = y_W x z_W."""
+    yaw = math.radians(wall.facing_yaw_deg)
+    z_w = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    y_w = np.array([0.0, 0.0, 1.0])
+    T = np.eye(4)
+    T[:3, :3] = np.stack([np.cross(y_w, z_w), y_w, z_w], axis=1)
+    T[:3, 3] = wall.origin_ned_m
+    return T
+
+
 class Scene:
     """The wall, its targets and distractors; renders RGB frames and ToF clouds from given poses.
 
@@ -714,13 +725,7 @@ class Scene:
             cfg.tof.width, cfg.tof.height, cfg.tof.fx, cfg.tof.fy, cfg.tof.cx, cfg.tof.cy
         )
 
-        # wall frame: z_W = facing direction (horizontal), y_W = down, x_W = y_W x z_W
-        yaw = math.radians(cfg.wall.facing_yaw_deg)
-        z_w = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-        y_w = np.array([0.0, 0.0, 1.0])
-        self.T_world_wall = np.eye(4)
-        self.T_world_wall[:3, :3] = np.stack([np.cross(y_w, z_w), y_w, z_w], axis=1)
-        self.T_world_wall[:3, 3] = cfg.wall.origin_ned_m
+        self.T_world_wall = wall_frame(cfg.wall)
         self.T_wall_world = np.linalg.inv(self.T_world_wall)
 
         layout_rng = np.random.default_rng([self.seed, STREAM_LAYOUT])

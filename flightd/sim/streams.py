@@ -33,6 +33,7 @@ OFFBOARD_DEFAULT_RATES_HZ: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: 10.0,
     mavlink.MAVLINK_MSG_ID_VFR_HUD: 4.0,
     mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 10.0,
+    mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 50.0,  # EE_FORCE, the tip's force sensor (with contact)
 }
 
 GCS_DEFAULT_RATES_HZ: dict[int, float] = {
@@ -51,6 +52,7 @@ GCS_DEFAULT_RATES_HZ: dict[int, float] = {
     mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: 2.0,
     mavlink.MAVLINK_MSG_ID_VFR_HUD: 4.0,
     mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 0.0,
+    mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 0.0,
 }
 
 

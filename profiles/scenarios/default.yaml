@@ -88,3 +88,11 @@ autopilot:                       # PX4-like behaviour; the PX4 names are served 
   z_pos_gain_per_s: 1.0          # MPC_Z_P
   z_vel_gain_per_s: 4.0          # MPC_Z_VEL_P_ACC
   z_vel_i_gain_per_s2: 1.0       # MPC_Z_VEL_I_ACC
+
+contact:                         # the end-effector tip touching the wall, target blocks and holes
+  enabled: true                  # the tip's force sensor streams as NAMED_VALUE_FLOAT "EE_FORCE"
+  tip_radius_m: 0.0015           # compliant tip (peg end); it fits the 8 mm hole within 2.5 mm
+  stiffness_n_per_m: 3000.0      # normal spring of tip + compliance
+  damping_n_s_per_m: 60.0
+  friction: 0.3                  # Coulomb, tip on the wall / block face
+  hole_wall_stiffness_n_per_m: 3000.0  # a seated tip is held laterally by the hole wall

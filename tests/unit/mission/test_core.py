@@ -452,7 +452,10 @@ def test_inconsistent_config_is_rejected(override: dict[str, float], match: str)
 
 def test_every_parameter_has_unit_range_and_reason() -> None:
     for f in dataclasses.fields(MissionConfig):
-        assert f.metadata["unit"] and f.metadata["doc"], f.name
+        assert f.metadata["doc"], f.name
+        if f.type in (bool, "bool"):  # switches have no unit or range
+            continue
+        assert f.metadata["unit"], f.name
         assert f.metadata["min"] is not None and f.metadata["max"] is not None, f.name
 
 

@@ -1,0 +1,429 @@
+"""The mission controller (pure): from odometry, the target estimate, the ToF wall plane and the
+contact sensor to one setpoint per control tick, through the mission state machine and the mixed
+motion policies. No asyncio, no bus, no clock: `step()` gets everything it reads.
+
+Per tick:
+1. geometry: the wall plane (kept in world NED since its ToF frame, so it moves with the vehicle
+   between frames) and the target, both in body FRD and camera; the tip's distance to the wall
+   along n; the alignment error Z |s - s*| (target vs the tip's image ray, metres at target depth);
+2. the mission core steps on those (flightd.mission.core) and says which policies weigh how much
+   and what the tip-to-wall distance reference is;
+3. every enabled policy runs on the same `PolicyInputs`; hover last, holding the linear directions
+   the others leave free (`owned_projector`); the metric-weighted resolve mixes them
+   (flightd.control.resolve) into a* = (linear, angular) in body FRD about the body origin;
+4. a* becomes a setpoint: linear acceleration rotated into NED, with a speed governor at the
+   velocity limit; the angular acceleration integrates into a body-rate command and that into an
+   attitude target for the fully actuated airframe (a "rate-integrated attitude": the autopilot's
+   attitude loop tracks it, and with no angular demand the attitude target simply stays).
+
+Policy weights: the mission's four (visual_servo, normal_keeping, distance, damping) scale the
+profile's weights; `integral` rides with the visual servo, `stabilisation` with normal keeping,
+`distance_keeping` with distance; `hover` always runs (its metric lives only where no one else acts).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from flightd.control.limits import Limits
+from flightd.control.policies import (
+    PoliciesConfig,
+    Policy,
+    PolicyInputs,
+    PositionHold,
+    build_policies,
+    down_in_body,
+    owned_projector,
+    policy_weights,
+    reset_all,
+)
+from flightd.control.resolve import PolicyDebug, PolicyOutput, ResolveConfig, resolve
+from flightd.geometry import (
+    Quat,
+    Vec3,
+    q_conj,
+    q_from_rotvec,
+    q_mul,
+    q_normalized,
+    q_tilt_rad,
+    q_to_rotvec,
+    q_yaw,
+)
+from flightd.mission.core import (
+    TARGET_STATES,
+    DistanceMode,
+    MissionCommand,
+    MissionConfig,
+    MissionCore,
+    MissionInputs,
+    MissionOutput,
+    MissionState,
+    PolicyWeights,
+)
+from flightd.msgs import Odometry, Setpoint, SetpointKind, WallPlane
+from flightd.perception.extrinsics import RigExtrinsics, apply_T, inv_T, rot_from_quat
+from flightd.schema import param
+from flightd.tracking.core import TargetState, TrackEstimate
+
+FloatArray = NDArray[np.float64]
+
+MISSION_POLICY_GROUP: dict[str, str] = {
+    "visual_servo": "visual_servo",
+    "integral": "visual_servo",
+    "normal_keeping": "normal_keeping",
+    "stabilisation": "normal_keeping",
+    "distance_keeping": "distance",
+    "damping": "damping",
+}
+APPROACH_RECOVERY_FACTOR = 3.0  # in APPROACH the tip may close in at this x the reference speed ...
+APPROACH_RECOVERY_MIN_MPS = 0.03  # ... and at least this fast
+SPEED_GOVERNOR_GAIN_PER_S = 2.0  # braking acceleration per m/s over the velocity limit
+
+
+@dataclass(frozen=True)
+class MissionControlConfig:
+    """How the mission controller reads its sensors and shapes its output (profile `mission_control`)."""
+
+    contact_force_threshold_n: float = param(
+        0.2, "N", 0.0, 100.0, "tip force sensor reading above this counts as contact", tunable=True
+    )
+    contact_push_mps2: float = param(
+        0.5, "m/s^2", 0.0, 3.0, "preload pressing the seated tip in CONTACT / HOLD (x mass = force)"
+    )
+    search_push_mps2: float = param(
+        0.1, "m/s^2", 0.0, 3.0, "lighter preload while the tip touches beside the hole, so the servo can slide it in"
+    )
+    plane_timeout_s: float = param(0.5, "s", 0.05, 10.0, "a ToF wall plane older than this is unknown")
+    plane_min_inliers: float = param(0.3, "", 0.0, 1.0, "plane fits with fewer inliers are ignored")
+    max_rate_cmd_radps: float = param(0.6, "rad/s", 0.01, 5.0, "largest body-rate command")
+    max_attitude_lead_rad: float = param(
+        0.15, "rad", 0.01, 1.0, "the attitude target leads the measured attitude by at most this"
+    )
+    max_tilt_margin_rad: float = param(
+        0.1, "rad", 0.0, 1.0, "measured tilt beyond the limit by more than this aborts (limits_exceeded)"
+    )
+    max_speed_margin: float = param(
+        1.5, "", 1.0, 10.0, "measured speed above this x the velocity limit aborts (limits_exceeded)"
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class PlaneBody:
+    """The wall plane in body FRD at its ToF frame's time: n . x + d = 0, n from the wall towards
+    the vehicle. Between frames it moves with the vehicle's velocity (not with the odometry's
+    position, whose white noise would enter the distance)."""
+
+    t_s: float
+    n_body: FloatArray
+    d_m: float
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ControllerOutput:
+    setpoint: Setpoint
+    mission: MissionOutput
+    debug: PolicyDebug
+    outputs: tuple[PolicyOutput, ...]
+    wall_distance_m: float
+    align_error_m: float
+    contact: bool
+    a_body: FloatArray = field(default_factory=lambda: np.zeros(6))
+
+
+def plane_to_body(plane: WallPlane, T_body_cam: FloatArray) -> PlaneBody | None:
+    """A camera-frame ToF plane fit into body FRD."""
+    n_c = np.asarray(plane.n_cam, dtype=np.float64)
+    if not (plane.valid and np.all(np.isfinite(n_c)) and math.isfinite(plane.d_m)):
+        return None
+    R_bc, t_bc = T_body_cam[:3, :3], T_body_cam[:3, 3]
+    n_b = R_bc @ n_c
+    return PlaneBody(plane.t_s, n_b, plane.d_m - float(n_b @ t_bc))
+
+
+class MissionController:
+    """Mission core + policies + resolve -> setpoint. One instance per daemon; `start()` per run."""
+
+    def __init__(
+        self,
+        mission: MissionConfig,
+        policies: PoliciesConfig,
+        rig: RigExtrinsics,
+        limits: Limits,
+        config: MissionControlConfig | None = None,
+        resolve_config: ResolveConfig | None = None,
+        mass_kg: float = 1.0,
+    ) -> None:
+        self.cfg = config or MissionControlConfig()
+        self.mission_cfg = mission
+        self.core = MissionCore(mission)
+        self.policies_cfg = policies
+        self.policies: dict[str, Policy] = build_policies(policies)
+        self.base_weights = policy_weights(policies)
+        self.rig = rig
+        self.limits = limits
+        self.resolve_cfg = resolve_config or ResolveConfig()
+        self.mass_kg = mass_kg
+        self.plane: PlaneBody | None = None
+        self._plane_t_s = -math.inf
+        self.q_cmd: Quat | None = None
+        self.w_cmd = np.zeros(3)
+        self._last_t: float | None = None
+        self._last_state = self.core.state
+        self.last: ControllerOutput | None = None
+
+    # --- inputs ---------------------------------------------------------------------------------
+
+    def on_plane(self, plane: WallPlane, arm_angle_rad: float) -> None:
+        """Keep the newest usable ToF plane, in body coordinates."""
+        if plane.t_s <= self._plane_t_s or plane.inlier_ratio < self.cfg.plane_min_inliers:
+            return
+        pb = plane_to_body(plane, self.rig.T_body_cam(arm_angle_rad))
+        if pb is not None:
+            self.plane, self._plane_t_s = pb, plane.t_s
+
+    def start(self, odom: Odometry) -> None:
+        """A fresh attitude command from the measured state; the hover anchor where we are."""
+        self.q_cmd = odom.q_wxyz
+        self.w_cmd = np.asarray(odom.w_frd_radps, dtype=np.float64).copy()
+        reset_all(self.policies)
+
+    # --- the step ---------------------------------------------------------------------------------
+
+    def step(
+        self,
+        t_s: float,
+        odom: Odometry,
+        target: TrackEstimate | None,
+        arm_angle_rad: float,
+        contact_force_n: float,
+        link_ok: bool,
+        commands: Sequence[MissionCommand] = (),
+        manual_rate_mps: float = 0.0,
+    ) -> ControllerOutput:
+        dt = 0.0 if self._last_t is None else max(0.0, min(0.1, t_s - self._last_t))
+        self._last_t = t_s
+        if self.q_cmd is None:
+            self.start(odom)
+        R_wb = rot_from_quat(odom.q_wxyz)
+        T_bc = self.rig.T_body_cam(arm_angle_rad)
+        p_tip_b = self.rig.p_tip_body(arm_angle_rad)
+        p_tip_c = self.rig.p_tip_cam()
+        p_w = np.asarray(odom.p_ned_m, dtype=np.float64)
+
+        v_b = R_wb.T @ np.asarray(odom.v_ned_mps, dtype=np.float64)
+        n_b: FloatArray | None = None
+        wall_d = math.nan
+        pl = self.plane
+        age_s = t_s - pl.t_s if pl is not None else math.inf
+        if pl is not None and age_s <= self.cfg.plane_timeout_s:
+            n_b = pl.n_body
+            d_b = pl.d_m - float(n_b @ v_b) * max(0.0, age_s)  # moving towards the wall shrinks d
+            wall_d = float(n_b @ p_tip_b) + d_b
+
+        p_target_c: FloatArray | None = None
+        align = math.nan
+        if target is not None and target.valid:
+            p_target_c = apply_T(inv_T(T_bc), np.asarray(target.p_body_frd_m, dtype=np.float64))
+            if p_target_c[2] > 1e-3 and p_tip_c[2] > 1e-3:
+                s = p_target_c[:2] / p_target_c[2]
+                s_star = p_tip_c[:2] / p_tip_c[2]
+                align = float(p_target_c[2] * np.linalg.norm(s - s_star))
+            else:
+                p_target_c = None
+
+        contact = math.isfinite(contact_force_n) and contact_force_n > self.cfg.contact_force_threshold_n
+        speed = math.sqrt(sum(c * c for c in odom.v_ned_mps))
+        limits_ok = (
+            q_tilt_rad(odom.q_wxyz) <= self.limits.max_tilt_rad + self.cfg.max_tilt_margin_rad
+            and speed <= self.limits.max_velocity_mps * self.cfg.max_speed_margin
+        )
+        mo = self.core.step(
+            MissionInputs(
+                t_s=t_s,
+                target_valid=p_target_c is not None,
+                target_state=target.state if target is not None else TargetState.NEVER_SEEN,
+                wall_distance_m=wall_d,
+                align_error_m=align,
+                link_ok=link_ok,
+                odometry_fresh=True,
+                limits_ok=limits_ok,
+                contact=contact,
+                manual_rate_mps=manual_rate_mps,
+                commands=tuple(commands),
+            )
+        )
+        if mo.state is not self._last_state:
+            if mo.state not in TARGET_STATES:
+                reset_all([p for n, p in self.policies.items() if n != "hover"])
+            self._last_state = mo.state
+
+        inp = PolicyInputs(
+            dt_s=dt,
+            v_body_mps=v_b,
+            w_body_radps=np.asarray(odom.w_frd_radps, dtype=np.float64),
+            T_body_cam=T_bc,
+            p_tip_cam_m=p_tip_c,
+            p_target_cam_m=p_target_c,
+            n_wall_body=n_b,
+            wall_distance_m=wall_d,
+            down_body=down_in_body(odom.q_wxyz),
+            ee_axis_body=self.rig.T_body_arm(arm_angle_rad)[:3, 0],
+            standoff_override_m=mo.distance_ref_m,
+            approach_speed_limit_mps=self._approach_limit(mo),
+            push_mps2=self._push(mo, wall_d),
+            p_ned_m=p_w,
+            R_ned_body=R_wb,
+        )
+        weights = self._weights(mo.weights)
+        others = [p(inp) for n, p in self.policies.items() if n != "hover"]
+        outputs = list(others)
+        hover = self.policies.get("hover")
+        if isinstance(hover, PositionHold):
+            owned = owned_projector(others, weights, hover.cfg.owned_threshold)
+            outputs.append(hover(_with_owned(inp, owned)))
+        a_star, debug = resolve(outputs, weights, self.resolve_cfg)
+        sp = self._setpoint(t_s, odom, R_wb, a_star, dt, mo)
+        out = ControllerOutput(sp, mo, debug, tuple(outputs), wall_d, align, contact, a_star)
+        self.last = out
+        return out
+
+    def _push(self, mo: MissionOutput, wall_d: float) -> float:
+        if mo.distance_mode is not DistanceMode.CONTACT_HOLD:
+            return math.nan
+        c = self.mission_cfg
+        seated = math.isfinite(wall_d) and wall_d <= c.contact_distance_m + c.touch_tolerance_m
+        return self.cfg.contact_push_mps2 if seated or not c.require_seated else self.cfg.search_push_mps2
+
+    def _approach_limit(self, mo: MissionOutput) -> float:
+        """In APPROACH the tip closes in no faster than the mission's reference moves."""
+        if mo.distance_mode is not DistanceMode.APPROACH:
+            return math.nan
+        c = self.mission_cfg
+        final = mo.distance_ref_m <= c.final_approach_distance_m
+        speed = c.final_approach_speed_mps if final else c.approach_speed_mps
+        # Room above the reference's own speed to win back what a gust took, but no ramming.
+        return max(APPROACH_RECOVERY_FACTOR * speed, APPROACH_RECOVERY_MIN_MPS)
+
+    def _weights(self, w: PolicyWeights) -> dict[str, float]:
+        group = {
+            "visual_servo": w.visual_servo,
+            "normal_keeping": w.normal_keeping,
+            "distance": w.distance,
+            "damping": w.damping,
+        }
+        out: dict[str, float] = {}
+        for name, base in self.base_weights.items():
+            g = MISSION_POLICY_GROUP.get(name)
+            out[name] = base * (group[g] if g is not None else 1.0)
+        return out
+
+    def _setpoint(
+        self, t_s: float, odom: Odometry, R_wb: FloatArray, a_star: FloatArray, dt: float, mo: MissionOutput
+    ) -> Setpoint:
+        cfg = self.cfg
+        a_ned = R_wb @ a_star[:3]
+        v = np.asarray(odom.v_ned_mps, dtype=np.float64)
+        speed = float(np.linalg.norm(v))
+        if speed > self.limits.max_velocity_mps:
+            # Governor: no push beyond the velocity limit, and a pull back.
+            u = v / speed
+            along = float(a_ned @ u)
+            want = -(speed - self.limits.max_velocity_mps) * SPEED_GOVERNOR_GAIN_PER_S
+            if along > want:
+                a_ned = a_ned - (along - want) * u
+        # Rate-integrated attitude target.
+        w = self.w_cmd + a_star[3:] * dt
+        n = float(np.linalg.norm(w))
+        if n > cfg.max_rate_cmd_radps:
+            w = w * (cfg.max_rate_cmd_radps / n)
+        if not np.all(np.isfinite(w)):
+            w = np.zeros(3)
+        self.w_cmd = w
+        q_cmd = self.q_cmd if self.q_cmd is not None else odom.q_wxyz
+        q_cmd = q_normalized(q_mul(q_cmd, q_from_rotvec(*(w * dt))))
+        lead = np.asarray(q_to_rotvec(q_mul(q_conj(odom.q_wxyz), q_cmd)))
+        lead_n = float(np.linalg.norm(lead))
+        if lead_n > cfg.max_attitude_lead_rad:  # anti-windup: the target stays near the vehicle
+            lead = lead * (cfg.max_attitude_lead_rad / lead_n)
+            q_cmd = q_normalized(q_mul(odom.q_wxyz, q_from_rotvec(*lead)))
+        self.q_cmd = q_cmd
+        a: Vec3 = (float(a_ned[0]), float(a_ned[1]), float(a_ned[2]))
+        return Setpoint(
+            t_s,
+            SetpointKind.ACCELERATION,
+            a,
+            odom.v_ned_mps,
+            odom.p_ned_m,
+            q_yaw(q_cmd),
+            q_cmd,
+            f"mission {mo.state}",
+        )
+
+    def status(self) -> dict[str, object]:
+        last = self.last
+        if last is None:
+            return {"state": str(self.core.state)}
+        mo = last.mission
+        return {
+            "state": str(mo.state),
+            "reason": mo.reason,
+            "waiting_for": mo.waiting_for,
+            "distance_mode": str(mo.distance_mode),
+            "distance_ref_m": round(mo.distance_ref_m, 4),
+            "wall_distance_m": _r(last.wall_distance_m),
+            "align_error_m": _r(last.align_error_m),
+            "contact": last.contact,
+            "manual": mo.manual_distance,
+            "standoff_m": mo.standoff_m,
+        }
+
+    def policies_view(self) -> dict[str, object]:
+        """Each policy's live acceleration, metric eigenvalues and weight, and the resolved command."""
+        last = self.last
+        if last is None:
+            return {"policies": [], "resolved": None, "state": str(self.core.state)}
+        by_name = {o.name: o for o in last.outputs}
+        rows = []
+        for term in last.debug.terms:
+            o = by_name.get(term.name)
+            rows.append(
+                {
+                    "name": term.name,
+                    "weight": round(term.weight, 4),
+                    "used": term.used,
+                    "a": [round(float(x), 4) for x in (o.a if o is not None else np.zeros(6))],
+                    "a_norm": _r(term.a_norm),
+                    "metric_eig": [round(float(x), 4) for x in term.eig_M],
+                    "note": term.reason,
+                }
+            )
+        return {
+            "state": str(last.mission.state),
+            "policies": rows,
+            "resolved": [round(float(x), 4) for x in last.debug.a],
+            "rejected": dict(last.debug.rejected),
+            "clamped": list(last.debug.clamped),
+        }
+
+
+def _with_owned(inp: PolicyInputs, owned: FloatArray) -> PolicyInputs:
+    return replace(inp, owned_linear_body=owned)
+
+
+def _r(x: float) -> float | None:
+    return round(x, 4) if math.isfinite(x) else None
+
+
+__all__ = [
+    "ControllerOutput",
+    "MissionControlConfig",
+    "MissionController",
+    "MissionState",
+    "PlaneBody",
+    "plane_to_body",
+]

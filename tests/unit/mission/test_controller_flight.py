@@ -1,0 +1,70 @@
+"""The mission controller flies the whole peg insertion in a closed loop with the simulator's rigid
+body and wall contact (sensors from truth, odometry with noise and drift, wind gusts)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flightd.control.limits import within_limits
+from flightd.control.policies import DistanceKeepingConfig, IntegralConfig, PoliciesConfig, VisualServoConfig
+from flightd.mission.core import MissionCommand, MissionCommandKind, MissionConfig
+
+from .flight import fly
+
+PEG_MISSION = MissionConfig(
+    contact_distance_m=0.002,
+    touch_tolerance_m=0.004,
+    require_seated=True,
+    distance_tolerance_m=0.02,
+    final_approach_distance_m=0.06,
+    final_approach_speed_mps=0.01,
+    final_align_tolerance_m=0.004,
+    approach_speed_mps=0.08,
+)
+
+# As profiles/sitl_mission.yaml: stiffer servo than the thesis's, integral action and hover on.
+PEG_POLICIES = PoliciesConfig(
+    enabled=(
+        "visual_servo", "normal_keeping", "distance_keeping", "stabilisation", "damping", "integral", "hover",
+    ),
+    visual_servo=VisualServoConfig(kp_1ps2=16.0, kd_1ps=8.0),
+    distance_keeping=DistanceKeepingConfig(time_constant_s=0.5, kv_1ps=4.0),
+    integral=IntegralConfig(ki_1ps3=1.5),
+)
+
+
+def test_peg_goes_in_and_stays_in_for_the_hold_under_gusts_and_noise() -> None:
+    log, ctrl = fly(
+        duration_s=90.0, seed=3, mission=PEG_MISSION, policies=PEG_POLICIES, gust_std_mps=0.3, target_noise_m=0.001
+    )
+    order = [e[2] for e in log.events]
+    assert order[:4] == ["acquire", "align", "approach", "contact"], log.events
+    assert order[-3:] == ["hold", "retreat", "done"], log.events  # retries (hold -> approach) allowed
+    last_hold = max(i for i, s in enumerate(log.state) if s == "hold")
+    first = last_hold
+    while log.state[first - 1] == "hold":
+        first -= 1
+    hold = range(first, last_hold + 1)
+    assert len(hold) * (log.t_s[1] - log.t_s[0]) >= 10.0 - 1e-6
+    assert all(log.in_hole[i] for i in hold), "the tip left the hole during HOLD"
+    err_mm = np.array([log.lateral_error_m[i] for i in hold]) * 1000
+    assert float(np.percentile(err_mm, 95)) < 3.0, err_mm.max()  # hole radius 4 mm - tip 1.5 mm + spring
+    assert max(log.force_n[i] for i in hold) < 6.0  # a light preload (2 N), not a ram
+    assert log.state[-1] == "done"
+    lim = ctrl.limits
+    assert all(within_limits(sp, lim) for sp in log.setpoints)  # type: ignore[arg-type]
+
+
+def test_operator_abort_backs_off_to_the_standoff_and_hovers() -> None:
+    abort = MissionCommand(MissionCommandKind.ABORT, source="test")
+    log, ctrl = fly(duration_s=40.0, seed=1, mission=PEG_MISSION, policies=PEG_POLICIES, commands={20.0: abort})
+    assert ("approach", "abort") in [(e[1], e[2]) for e in log.events]
+    assert log.state[-1] == "abort"
+    st = ctrl.status()
+    assert isinstance(st["wall_distance_m"], float)
+    # backed off to (at least) the 1 m standoff, never closer; and hovering there
+    assert st["wall_distance_m"] >= 0.95
+    speeds = [math.dist(sp.v_ned_mps, (0, 0, 0)) for sp in log.setpoints[-200:]]  # type: ignore[attr-defined]
+    assert max(speeds) < 0.1
