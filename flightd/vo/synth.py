@@ -545,7 +545,7 @@ def _try_random_flight(
     yaw_rate = rng.uniform(yr_lo, yr_hi)
     a_ou = np.zeros(3)
     a_filt = np.zeros(3)
-    k_rep = 4.0  # m/s^2 of push at the margin
+    k_rep = 1.5  # m/s^2 of push at the margin (times the approach-speed factor)
     k_speed = 1.0  # 1/s, pull of |v| to the target speed
     c_decay = math.exp(-dt / tau)
     c_noise = sigma * math.sqrt(1.0 - c_decay * c_decay)
@@ -566,7 +566,7 @@ def _try_random_flight(
         speed = float(np.linalg.norm(v))
         if speed > 1e-6:
             a += k_speed * (speed_target - speed) * v / speed
-        brake_m = max(0.5, vmax * vmax / (2.0 * k_rep))  # repulsion starts this far outside the margin
+        brake_m = max(0.7, vmax * vmax / k_rep)  # repulsion starts twice the braking distance outside the margin
         for axis in range(3):
             for sign, dist in ((1.0, p[axis] - bounds.lo_m[axis]), (-1.0, bounds.hi_m[axis] - p[axis])):
                 gap = dist - margin_m
@@ -578,7 +578,7 @@ def _try_random_flight(
             if gap < brake_m:
                 v_in = max(0.0, -float(normal @ v))
                 a += normal * k_rep * (1.0 - max(gap, 0.0) / brake_m) * (1.0 + 2.0 * v_in)
-        a_filt += (a - a_filt) * min(1.0, dt / 0.2)  # attitude follows the command with ~0.2 s lag
+        a_filt += (a - a_filt) * min(1.0, dt / 0.3)  # attitude follows the command with ~0.3 s lag
         v = v + a * dt
         speed = float(np.linalg.norm(v))
         if speed > vmax:
