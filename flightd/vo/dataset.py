@@ -29,6 +29,7 @@ import json
 import math
 import os
 import re
+import shutil
 import struct
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -48,12 +49,14 @@ __all__ = [
     "RgbdFrame",
     "Sequence",
     "format_pose",
+    "materialise_sequence",
     "read_pose_file",
     "read_sequence",
     "read_splits",
     "seq_dir_name",
     "write_scene",
     "write_sequence",
+    "write_splits",
 ]
 
 DEPTH_INVALID_MM = 65535  # 7-Scenes marks missing depth with 65535; 0 is treated as invalid too
@@ -391,6 +394,46 @@ def write_sequence(
     return n
 
 
+def materialise_sequence(
+    src: Sequence, positions: Iterable[int], dst: str | os.PathLike[str], *, overwrite: bool = False
+) -> int:
+    """Copy the frames at `positions` of `src` into a new sequence directory, numbered 0..n-1.
+
+    Files are copied byte for byte (no re-encoding, so pixels and poses are exact), each to a hidden
+    temporary name and renamed; the source's intrinsics are written as intrinsics.json. Returns the
+    frame count.
+    """
+    out = Path(dst)
+    out.mkdir(parents=True, exist_ok=True)
+    old = [e for e in os.listdir(out) if _FRAME_RE.match(e)]
+    if old and not overwrite:
+        raise DatasetError(f"{out}: already holds {len(old)} frame files (pass overwrite=True)")
+    n = 0
+    for pos in positions:
+        fid = src.frame_ids[src._position(int(pos))]
+        for kind in ("color.png", "depth.png", "pose.txt"):
+            target = out / _frame_name(n, kind)
+            tmp = target.with_name(f".{target.name}.tmp")
+            shutil.copyfile(src._file(fid, kind), tmp)
+            os.replace(tmp, target)
+        n += 1
+    if n == 0:
+        raise DatasetError(f"{out}: no frames to copy from {src.path}")
+    for e in old:
+        m = _FRAME_RE.match(e)
+        if m is not None and int(m.group(1)) >= n:
+            (out / e).unlink()
+    _atomic_write(out / INTRINSICS_FILE, (json.dumps(src.intrinsics.to_json(), indent=1) + "\n").encode())
+    return n
+
+
+def write_splits(root: str | os.PathLike[str], train: Iterable[int], test: Iterable[int]) -> None:
+    """TrainSplit.txt / TestSplit.txt listing sequence numbers ('sequence3' for seq-03)."""
+    out = Path(root)
+    for fname, numbers in ((SPLIT_FILES["train"], train), (SPLIT_FILES["test"], test)):
+        _atomic_write(out / fname, "".join(f"sequence{k}\n" for k in sorted(numbers)).encode())
+
+
 def read_splits(scene_root: str | os.PathLike[str]) -> dict[str, list[Path]]:
     """{'train': [...], 'test': [...]} sequence directories named by TrainSplit.txt / TestSplit.txt."""
     root = Path(scene_root)
@@ -442,7 +485,5 @@ def write_scene(
                 raise DatasetError(f"{out / name}: sequence in both train and test")
             counts[name] = write_sequence(out / name, frames, intrinsics, overwrite=overwrite)
             numbers[split].append(int(m.group(1)))
-    for split, fname in SPLIT_FILES.items():
-        text = "".join(f"sequence{k}\n" for k in sorted(numbers[split]))
-        _atomic_write(out / fname, text.encode())
+    write_splits(out, numbers["train"], numbers["test"])
     return counts

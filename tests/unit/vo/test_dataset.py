@@ -14,6 +14,7 @@ from flightd.vo.dataset import (
     DatasetError,
     Intrinsics,
     RgbdFrame,
+    materialise_sequence,
     read_sequence,
     read_splits,
     write_scene,
@@ -257,3 +258,18 @@ def test_intrinsics_scaled_and_K() -> None:
     np.testing.assert_array_equal(SEVEN_SCENES.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
     with pytest.raises(ValueError, match="fx"):
         Intrinsics(10, 10, float("nan"), 1, 1, 1)
+
+
+def test_materialise_sequence_copies_exact_frames(tmp_path: Path) -> None:
+    frames = _frames(5)
+    write_sequence(tmp_path / "src", frames, SMALL)
+    src = read_sequence(tmp_path / "src")
+    assert materialise_sequence(src, [0, 2, 4], tmp_path / "dst") == 3
+    dst = read_sequence(tmp_path / "dst")
+    assert dst.frame_ids == (0, 1, 2) and dst.intrinsics == SMALL
+    for j, i in enumerate([0, 2, 4]):
+        np.testing.assert_array_equal(dst[j].color, frames[i].color)
+        np.testing.assert_array_equal(dst[j].depth_mm, frames[i].depth_mm)
+        assert np.array_equal(dst[j].T_world_cam, frames[i].T_world_cam)
+    with pytest.raises(DatasetError, match="already holds"):
+        materialise_sequence(src, [1], tmp_path / "dst")
