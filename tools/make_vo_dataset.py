@@ -182,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         "intrinsics": intr.to_json(),
         "room_m": list(room_m),
         "obstacles": len(scene.boxes),
+        "obstacles_not_placed": scene.boxes_not_placed,
         "bake_s": bake_s,
         "render_ms_per_frame": 1e3 * render_s[0] / max(n_frames, 1),
         "total_ms_per_frame": 1e3 * total_s / max(n_frames, 1),
@@ -193,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"wrote {n_frames} frames in {n_seq} sequences to {args.out_root} ({size_mb:.1f} MB)")
     print(f"  train: {' '.join(summary['train']) or '-'}   test: {' '.join(summary['test']) or '-'}")
+    if scene.boxes_not_placed:
+        print(f"  {scene.boxes_not_placed} requested obstacles did not fit the room and were left out")
     print(f"  {intr.width}x{intr.height} fx={intr.fx:g} fy={intr.fy:g} cx={intr.cx:g} cy={intr.cy:g}")
     print(
         f"  texture bake {bake_s:.2f} s; render {summary['render_ms_per_frame']:.1f} ms/frame, "

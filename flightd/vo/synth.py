@@ -134,6 +134,8 @@ class RoomScene:
     """An axis-aligned textured room with a few obstacle boxes, rendered by ray casting.
 
     Everything (obstacle layout, textures) is a function of `seed` and the parameters only.
+    Obstacles keep 1 m from the walls and from each other; those that find no such spot are left
+    out and counted in `boxes_not_placed`.
     """
 
     def __init__(
@@ -154,6 +156,7 @@ class RoomScene:
         self.room_min_m = np.array([0.0, 0.0, -self.size_m[2]])
         self.room_max_m = np.array([self.size_m[0], self.size_m[1], 0.0])
         rng = np.random.default_rng([seed, 1])
+        self.boxes_not_placed = 0  # requested obstacles that found no free spot (small rooms)
         self.boxes: tuple[Box, ...] = tuple(boxes) if boxes is not None else self._place_boxes(rng, n_crates, n_pillars)
         self._faces: list[_Face] = []
         self._build_faces()
@@ -180,12 +183,16 @@ class RoomScene:
             for _ in range(200):
                 sx, sy = rng.uniform(0.25, 0.45, 2) if pillar else rng.uniform(0.4, 1.2, 2)
                 h = H if pillar else float(rng.uniform(0.4, 1.2))
+                if Lx - clearance_m - sx <= clearance_m or Ly - clearance_m - sy <= clearance_m:
+                    continue  # does not fit with clearance in this room
                 x0 = rng.uniform(clearance_m, Lx - clearance_m - sx)
                 y0 = rng.uniform(clearance_m, Ly - clearance_m - sy)
                 cand = Box((float(x0), float(y0), -h), (float(x0 + sx), float(y0 + sy), 0.0))
                 if all(_boxes_apart(cand, b, clearance_m) for b in out):
                     out.append(cand)
                     break
+            else:
+                self.boxes_not_placed += 1
         return tuple(out)
 
     def _build_faces(self) -> None:
@@ -400,18 +407,23 @@ def _make_texture(rng: np.random.Generator, width_px: int, height_px: int, p: Te
     """One face's RGB texture: coloured value noise plus anti-aliased rectangles, discs and lines."""
     texel = p.texel_m
     base = rng.uniform(0.3, 0.7, 3)
-    img = np.empty((height_px, width_px, 3), np.float32)
-    img[:] = base
     weights = np.linspace(1.0, 0.5, len(p.noise_cells_m))
     weights *= p.noise_amplitude / weights.sum()
+    # Sum the octaves on the finest octave's lattice (1/cell^2 of the texels), then upsample once:
+    # the full-resolution work is a single uint8 resize.
+    fine_px = max(2.0, min(p.noise_cells_m) / texel)
+    fw, fh = math.ceil(width_px / fine_px) + 2, math.ceil(height_px / fine_px) + 2
+    acc = np.empty((fh, fw, 3), np.float32)
+    acc[:] = base
     for cell_m, w in zip(p.noise_cells_m, weights, strict=True):
-        cell_px = max(2.0, cell_m / texel)
-        gw, gh = math.ceil(width_px / cell_px) + 2, math.ceil(height_px / cell_px) + 2
+        ratio = max(1.0, max(2.0, cell_m / texel) / fine_px)  # lattice spacing in fine cells
+        gw, gh = math.ceil(fw / ratio) + 2, math.ceil(fh / ratio) + 2
         grid = rng.uniform(-1.0, 1.0, (gh, gw, 3)).astype(np.float32)
-        # Upsample the lattice; crop so the lattice spacing is cell_px texels exactly.
-        big = cv2.resize(grid, (round(gw * cell_px), round(gh * cell_px)), interpolation=cv2.INTER_CUBIC)
-        img += w * big[:height_px, :width_px]
-    canvas = np.clip(img * 255.0, 0, 255).astype(np.uint8)
+        big = cv2.resize(grid, (round(gw * ratio), round(gh * ratio)), interpolation=cv2.INTER_CUBIC)
+        acc += w * big[:fh, :fw]
+    lattice = np.clip(acc * 255.0, 0, 255).astype(np.uint8)
+    full = cv2.resize(lattice, (round(fw * fine_px), round(fh * fine_px)), interpolation=cv2.INTER_CUBIC)
+    canvas = np.ascontiguousarray(full[:height_px, :width_px])
 
     area_m2 = width_px * height_px * texel * texel
     n_shapes = rng.poisson(p.shapes_per_m2 * area_m2)

@@ -199,3 +199,13 @@ def test_render_sequence_yields_frames(room: RoomScene) -> None:
     assert [f.index for f in frames] == list(range(len(poses)))
     assert frames[0].color.shape == (60, 80, 3) and frames[0].depth_mm.dtype == np.uint16
     np.testing.assert_array_equal(frames[-1].T_world_cam, poses[-1])
+
+
+def test_obstacles_that_do_not_fit_are_counted() -> None:
+    small = RoomScene(seed=0, size_m=(2.2, 2.2, 2.0), n_crates=2, n_pillars=1)
+    assert small.boxes == () and small.boxes_not_placed == 3
+    big = RoomScene(seed=0, n_crates=2, n_pillars=1)
+    assert len(big.boxes) + big.boxes_not_placed == 3 and len(big.boxes) >= 2
+    for b in big.boxes:  # clear of the walls by 1 m, standing on the floor
+        assert b.min_m[0] >= 1.0 and b.max_m[0] <= 7.0 and b.min_m[1] >= 1.0 and b.max_m[1] <= 5.0
+        assert b.max_m[2] == 0.0
