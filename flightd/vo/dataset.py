@@ -34,6 +34,7 @@ import struct
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -219,7 +220,7 @@ def _read_depth(path: Path) -> NDArray[np.uint16]:
         raise DatasetError(f"{path}: cannot decode depth PNG")
     if img.dtype != np.uint16 or img.ndim != 2:
         raise DatasetError(f"{path}: depth must be single-channel uint16, is {img.dtype} shape {img.shape}")
-    return img
+    return cast(NDArray[np.uint16], img)
 
 
 class Sequence:
@@ -340,7 +341,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _encode_png(img: NDArray[np.generic], what: str) -> bytes:
+def _encode_png(img: np.ndarray, what: str) -> bytes:
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise DatasetError(f"{what}: PNG encoding failed")

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import cv2
 import numpy as np
@@ -342,7 +343,7 @@ class RoomScene:
         depth_mm[valid] = depth_mm_f[valid].astype(np.uint16)
         if not valid.all():
             color[~np.isfinite(depth_m)] = 0
-        return color, depth_mm
+        return cast(NDArray[np.uint8], color), depth_mm
 
     def _hit_box(
         self, b: Box, face0: int, T: F64, intr: Intrinsics, o: F64, d: F32, inv: F32, t: F32, face: NDArray[np.int16]
