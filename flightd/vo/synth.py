@@ -304,7 +304,7 @@ class RoomScene:
         face = np.zeros(d.shape[1], np.int16)
         for a in range(3):
             pos = d[a] > 0
-            t_a = (np.where(pos, np.float32(hi[a] - o[a]), np.float32(lo[a] - o[a])) * inv[a]).astype(np.float32)
+            t_a = (np.where(pos, np.float32(hi[a] - o[a]), np.float32(lo[a] - o[a])) * inv[a]).astype(np.float32, copy=False)
             closer = t_a < t
             t = np.where(closer, t_a, t)
             face = np.where(closer, (2 * a + pos).astype(np.int16), face)
@@ -337,12 +337,12 @@ class RoomScene:
                 valid &= rng.random(depth_m.shape, np.float32) >= depth_noise.invalid_fraction
         else:
             depth_mm_f = depth_m * np.float32(1000.0)
-        valid &= depth_mm_f < DEPTH_INVALID_MM - 0.5
-        depth_mm = np.full((H, W), DEPTH_INVALID_MM, np.uint16)
-        np.rint(depth_mm_f, out=depth_mm_f, where=valid)
-        depth_mm[valid] = depth_mm_f[valid].astype(np.uint16)
-        if not valid.all():
-            color[~np.isfinite(depth_m)] = 0
+        # Codes 1..65534 only: 0 and 65535 mean invalid in 7-Scenes.
+        valid &= (depth_mm_f >= 0.5) & (depth_mm_f < DEPTH_INVALID_MM - 0.5)
+        depth_mm = np.where(valid, np.rint(depth_mm_f), np.float32(DEPTH_INVALID_MM)).astype(np.uint16)
+        no_hit = ~np.isfinite(depth_m)
+        if no_hit.any():
+            color[no_hit] = 0
         return cast(NDArray[np.uint8], color), depth_mm
 
     def _hit_box(
@@ -358,8 +358,8 @@ class RoomScene:
         t_far = np.full(ds.shape[1], np.inf, np.float32)
         f = np.zeros(ds.shape[1], np.int16)
         for a in range(3):
-            t1 = (np.float32(b.min_m[a] - o[a]) * invs[a]).astype(np.float32)
-            t2 = (np.float32(b.max_m[a] - o[a]) * invs[a]).astype(np.float32)
+            t1 = (np.float32(b.min_m[a] - o[a]) * invs[a]).astype(np.float32, copy=False)
+            t2 = (np.float32(b.max_m[a] - o[a]) * invs[a]).astype(np.float32, copy=False)
             neg = ds[a] < 0
             tn = np.where(neg, t2, t1)  # entering slab: the min face if moving +, the max face if moving -
             tf = np.where(neg, t1, t2)
