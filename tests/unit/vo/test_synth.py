@@ -209,3 +209,30 @@ def test_obstacles_that_do_not_fit_are_counted() -> None:
     for b in big.boxes:  # clear of the walls by 1 m, standing on the floor
         assert b.min_m[0] >= 1.0 and b.max_m[0] <= 7.0 and b.min_m[1] >= 1.0 and b.max_m[1] <= 5.0
         assert b.max_m[2] == 0.0
+
+
+def test_rendered_frames_give_back_the_true_motion_by_pnp(room: RoomScene) -> None:
+    # Given two frames 5 apart on a random flight, rendered at 320x240
+    poses = random_trajectory(np.random.default_rng(2), 40, 30.0, (0.6, 1.0), scene=room)
+    Ta, Tb = poses[20], poses[25]
+    (ca, da), (cb, _) = room.render(Ta, QVGA), room.render(Tb, QVGA)
+    # When ORB features of frame a are back-projected with its depth and PnP-matched in frame b
+    orb = cv2.ORB_create(nfeatures=1500)
+    ka, desc_a = orb.detectAndCompute(cv2.cvtColor(ca, cv2.COLOR_RGB2GRAY), None)
+    kb, desc_b = orb.detectAndCompute(cv2.cvtColor(cb, cv2.COLOR_RGB2GRAY), None)
+    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(desc_a, desc_b)
+    uv_a = np.array([ka[m.queryIdx].pt for m in matches])
+    uv_b = np.array([kb[m.trainIdx].pt for m in matches])
+    z_m = da[np.round(uv_a[:, 1]).astype(int), np.round(uv_a[:, 0]).astype(int)] / 1000.0
+    K = QVGA.K
+    p_a = np.column_stack([(uv_a[:, 0] - K[0, 2]) * z_m / K[0, 0], (uv_a[:, 1] - K[1, 2]) * z_m / K[1, 1], z_m])
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(p_a, uv_b, K, None, reprojectionError=2.0)
+    assert ok and len(inliers) > 50
+    T_b_a = np.eye(4)
+    T_b_a[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T_b_a[:3, 3] = tvec.ravel()
+    # Then it is the ground-truth motion: T_b_a = inv(T_world_b) T_world_a
+    T_true = relative_pose(Tb, Ta)
+    assert np.linalg.norm(T_b_a[:3, 3] - T_true[:3, 3]) < 0.01  # metres, of a ~0.15 m move
+    assert math.degrees(rotation_angle_rad(T_b_a[:3, :3].T @ T_true[:3, :3])) < 0.3
+    assert np.linalg.norm(T_true[:3, 3]) > 0.05
