@@ -165,6 +165,9 @@ class Sample:
             raise ValueError(f"Sample {self.sequence}: indices must be a non-empty 1-D integer array")
         if idx[0] < 0 or np.any(np.diff(idx) <= 0):
             raise ValueError(f"Sample {self.sequence}: indices must be >= 0 and strictly increasing")
+        # Normalise so samples built from str paths or lists compare and look up like the rest.
+        object.__setattr__(self, "sequence", Path(self.sequence))
+        object.__setattr__(self, "indices", idx.astype(np.int64, copy=False))
 
 
 def write_index(path: str | os.PathLike[str], samples: Iterable[Sample]) -> int:

@@ -175,3 +175,11 @@ def test_speed_stats() -> None:
     assert stats.summary()["n_samples"] == 2
     v, w = sample_speeds(_walk(50), np.arange(50), 30.0)
     assert v > 0 and w > 0 and math.isfinite(w)
+
+
+def test_sample_normalises_and_rejects() -> None:
+    s = Sample("seq-01", [0, 3, 4])  # type: ignore[arg-type]
+    assert s.sequence == Path("seq-01") and s.indices.dtype == np.int64
+    for bad in ([], [3, 3], [2, 1], [-1, 0], [0.5, 1.5]):
+        with pytest.raises(ValueError, match="seq-01"):
+            Sample(Path("seq-01"), np.asarray(bad))
