@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         "materialised_sequences": materialised,
         "sequences_too_short_for_mbda": unchanged_by_mbda if args.method != "sliding" else 0,
         "sequences_shorter_than_window": no_window if args.method != "mbda" else 0,
+        "ignored_files": sum(len(seq.ignored_files) for seq in sequences.values()),
         "fps": args.fps,
         "speed_table": table,
     }
@@ -178,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {summary['sequences_too_short_for_mbda']} sequences <= {args.min_len} frames left unchanged by MbDA")
     if summary["sequences_shorter_than_window"]:
         print(f"  {summary['sequences_shorter_than_window']} sequences shorter than {args.window_min} frames gave no window")
+    if summary["ignored_files"]:
+        print(f"  {summary['ignored_files']} non-frame files in the sequence directories were ignored")
     print(f"  mean speed per sample at {args.fps:g} fps:")
     print(f"  {'method':<9} {'n':>5} {'frames':>11} {'min m/s':>8} {'med m/s':>8} {'max m/s':>8} {'min deg/s':>9} {'med deg/s':>9} {'max deg/s':>9}")
     for r in table:
