@@ -56,6 +56,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     g.add_argument("--run-max", type=int, default=1, help="deleted frames come in runs of 1..run-max")
     g.add_argument("--cumulative", action="store_true", help="each round deletes from the previous round's result")
     g = ap.add_argument_group("sliding windows")
+    g.add_argument("--start", type=int, default=0, help="first frame a window may use")
+    g.add_argument("--end", type=int, default=None, help="window end bound (exclusive); negative counts from the end; default all")
     g.add_argument("--window-min", type=int, default=32)
     g.add_argument("--window-max", type=int, default=64)
     g.add_argument("--stride", type=int, default=16)
@@ -108,8 +110,11 @@ def main(argv: list[str] | None = None) -> int:
                 ):
                     samples.append(Sample(d, idx, "mbda"))
         if args.method in ("sliding", "both"):
+            end = n if args.end is None else (n + args.end if args.end < 0 else min(args.end, n))
             wins = sliding_windows(
                 n,
+                start=min(args.start, end),
+                end=end,
                 window_range=(args.window_min, args.window_max),
                 stride=args.stride,
                 rng=rng,

@@ -107,3 +107,15 @@ def test_augment_text_summary_and_errors(tiny_root: tuple[Path, dict[str, Any]],
     assert "med m/s" in proc.stdout
     bad = _run("augment_vo_dataset.py", str(tmp_path / "nowhere"), "--out", str(tmp_path / "j.jsonl"))
     assert bad.returncode == 2 and "TrainSplit.txt" in bad.stderr
+
+
+def test_augment_sliding_start_end(tiny_root: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    root, _ = tiny_root
+    index = tmp_path / "s.jsonl"
+    proc = _run(
+        "augment_vo_dataset.py", str(root), "--method", "sliding", "--start", "3", "--end", "-2",
+        "--window-min", "5", "--window-max", "5", "--stride", "4", "--out", str(index), "--no-progress",
+    )
+    assert proc.returncode == 0, proc.stderr
+    # 20 frames, windows inside [3, 18): starts 3, 7, 11
+    assert [s.indices.tolist() for s in read_index(index)] == [list(range(k, k + 5)) for k in (3, 7, 11)]
