@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import math
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from flightd.vo.dataset import (
     SEVEN_SCENES,
@@ -273,3 +276,17 @@ def test_materialise_sequence_copies_exact_frames(tmp_path: Path) -> None:
         assert np.array_equal(dst[j].T_world_cam, frames[i].T_world_cam)
     with pytest.raises(DatasetError, match="already holds"):
         materialise_sequence(src, [1], tmp_path / "dst")
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 12), st.integers(1, 12))
+def test_round_trip_property(seed: int, width: int, height: int) -> None:
+    # Any image size and any rigid pose survive bit-exactly (17 significant digits in the pose text).
+    intr = Intrinsics(width, height, 10.0, 10.0, width / 2, height / 2)
+    frames = _frames(2, intr, seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        write_sequence(Path(tmp) / "s", frames, intr)
+        seq = read_sequence(Path(tmp) / "s")
+        for a, b in zip(frames, seq, strict=True):
+            assert np.array_equal(a.color, b.color) and np.array_equal(a.depth_mm, b.depth_mm)
+            assert np.array_equal(a.T_world_cam, b.T_world_cam)
