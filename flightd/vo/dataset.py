@@ -313,6 +313,18 @@ class Sequence:
         for j in range(len(self)):
             yield self[j]
 
+    def color(self, i: int) -> NDArray[np.uint8]:
+        """Colour of the i-th frame only, uint8 RGB (H,W,3) (no depth decode)."""
+        return _read_color(self.color_path(i))
+
+    def depth_mm(self, i: int) -> NDArray[np.uint16]:
+        """Depth of the i-th frame only, uint16 mm (H,W) (no colour decode)."""
+        return _read_depth(self.depth_path(i))
+
+    def pose(self, i: int) -> NDArray[np.float64]:
+        """T_world_cam of the i-th frame (4,4)."""
+        return self._poses[self._position(i)].copy()
+
     def poses(self) -> NDArray[np.float64]:
         """(N,4,4) T_world_cam of every frame (read and validated on open; no PNG is decoded)."""
         return self._poses.copy()

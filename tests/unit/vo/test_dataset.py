@@ -56,6 +56,11 @@ def test_round_trip_is_bit_exact(tmp_path: Path) -> None:
         assert np.array_equal(a.T_world_cam, b.T_world_cam)  # exact, not approximately
     assert np.array_equal(seq.poses(), np.stack([f.T_world_cam for f in frames]))
     assert seq[-1].index == 3
+    np.testing.assert_array_equal(seq.color(2), frames[2].color)
+    np.testing.assert_array_equal(seq.depth_mm(-1), frames[3].depth_mm)
+    assert np.array_equal(seq.pose(1), frames[1].T_world_cam)
+    with pytest.raises(IndexError):
+        seq[4]
 
 
 def test_color_is_rgb_not_bgr(tmp_path: Path) -> None:
