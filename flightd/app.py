@@ -27,6 +27,7 @@ from flightd.link.connection import LinkConfig, MavlinkConnection
 from flightd.link.flavours import ServoMapping
 from flightd.link.signing import SigningConfig, UnsignedPolicy, load_key
 from flightd.log import get_logger
+from flightd.mission.controller import MissionController
 from flightd.msgs import SetpointKind
 from flightd.notify import LoopWatchdog, SystemdNotifier
 from flightd.operator.params import ParamTable
@@ -221,11 +222,25 @@ class App:
             log.info("stopped", link=self.link.status(), control=self.control.status())
 
 
+def make_mission(profile: Profile) -> MissionController:
+    """The mission controller: the mission core, the profile's policies and the rig they act through."""
+    profile.mission.validate()
+    return MissionController(
+        profile.mission,
+        profile.control.policies,
+        RigExtrinsics(profile.perception.rig),
+        core_config(profile).limits,
+        profile.mission_control,
+        profile.control.resolve,
+    )
+
+
 def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
     bus = Bus()
     clock = clock or LinkClock()
     link = MavlinkConnection(link_config(profile), bus, clock)
-    core = ControlCore(core_config(profile), plan_steps(profile))
+    mission = make_mission(profile) if profile.perception.enabled else None
+    core = ControlCore(core_config(profile), plan_steps(profile), mission)
     servo = math.radians(profile.servo.initial_angle_deg) if profile.servo.enabled else None
     control = ControlTask(
         core,

@@ -12,6 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from flightd.control.policies import PoliciesConfig
+from flightd.control.resolve import ResolveConfig
+from flightd.mission.controller import MissionControlConfig
+from flightd.mission.core import MissionConfig
 from flightd.perception.depth import DepthConfig
 from flightd.perception.detector import DetectorConfig
 from flightd.perception.extrinsics import RigGeometry
@@ -90,7 +94,11 @@ class GainsSection:
 class StepSection:
     """One step of a scripted plan."""
 
-    action: str = param("hold", doc="what to do", choices=("takeoff", "hold", "move", "land"))
+    action: str = param(
+        "hold",
+        doc="what to do; mission: fly the peg-insertion mission until it is DONE",
+        choices=("takeoff", "hold", "move", "mission", "land"),
+    )
     duration_s: float = param(0.0, "s", 0.0, 3600.0, "hold: how long")
     altitude_m: float = param(1.5, "m", 0.1, 100.0, "takeoff: height above the start point")
     offset_ned_m: tuple[float, float, float] = param((0.0, 0.0, 0.0), "m", -1000.0, 1000.0, "move: offset")
@@ -117,7 +125,11 @@ class ControlSection:
     )
     gains: GainsSection = section(GainsSection)
     limits: LimitsSection = section(LimitsSection)
-    plan: list[StepSection] = param([], doc="scripted steps (takeoff / hold / move / land) run once engaged")
+    plan: list[StepSection] = param(
+        [], doc="scripted steps (takeoff / hold / move / mission / land) run once engaged"
+    )
+    policies: PoliciesConfig = section(PoliciesConfig, "motion policies the mission mixes (resolve)")
+    resolve: ResolveConfig = section(ResolveConfig, "the metric-weighted resolve: clamps and audit")
 
     def validate(self) -> None:
         for i, step in enumerate(self.plan):
@@ -200,6 +212,10 @@ class Profile:
     camera: CameraSection = section(CameraSection, "RGB camera intrinsics")
     sensors: SensorsSection = section(SensorsSection, "camera and ToF backends")
     perception: PerceptionSection = section(PerceptionSection, "detector, depth fusion, rig geometry")
+    mission: MissionConfig = section(MissionConfig, "peg-insertion mission state machine")
+    mission_control: MissionControlConfig = section(
+        MissionControlConfig, "how the mission reads contact and the wall plane, shapes its setpoints"
+    )
     record: RecordSection = section(RecordSection, "flight recorder")
     operator: OperatorSection = section(OperatorSection, "operator link: parameters, commands, status")
     log: LogSection = section(LogSection)

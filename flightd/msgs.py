@@ -132,11 +132,40 @@ class ControlState:
     loop_rate_hz: float = 0.0
 
 
+@dataclass(frozen=True, slots=True)
+class ContactSensor:
+    """The end effector's force sensor (NAMED_VALUE_FLOAT "EE_FORCE" from the autopilot). Published by link/."""
+
+    t_s: float
+    force_n: float
+
+
+@dataclass(frozen=True, slots=True)
+class MissionStatus:
+    """The mission's state and what it measures, for telemetry, the recorder and the operator.
+    Published by control/ on every change and at 10 Hz while a mission step runs."""
+
+    t_s: float
+    state: str
+    reason: str
+    waiting_for: str
+    wall_distance_m: float  # tip to wall along the wall normal (NaN: unknown)
+    align_error_m: float  # tip ray to target at the target's depth (NaN: unknown)
+    distance_ref_m: float
+    contact: bool
+    manual_distance: bool
+    standoff_m: float
+    target_id: int = -1
+
+
 class OperatorCommandKind(enum.StrEnum):
     ENGAGE = "engage"  # start (or resume) the plan
     HOLD = "hold"  # stop and hold here
     MOVE = "move"  # hold at the current hold point + offset
     LAND = "land"
+    SELECT_TARGET = "select_target"  # extra: target_index (the tracker's track id)
+    SET_STANDOFF = "set_standoff"  # extra: standoff_m
+    MANUAL_DISTANCE = "manual_distance"  # extra: manual (1 on / 0 off), distance_rate_mps (+ away)
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from flightd.control.limits import Limits, enforce
 from flightd.control.plan import PlanRunner, PlanStep
 from flightd.geometry import is_finite_vec, quat_from_yaw, yaw_from_quat
+from flightd.mission.controller import ControllerOutput, MissionController
+from flightd.mission.core import MissionCommand, MissionCommandKind, MissionState
 from flightd.msgs import (
     ZERO3,
     ControlMode,
@@ -33,6 +35,7 @@ from flightd.msgs import (
     Vec3,
     VehicleStatus,
 )
+from flightd.tracking.core import TrackEstimate
 
 
 class Request(enum.StrEnum):
@@ -57,6 +60,15 @@ class CoreConfig:
     ref_accel_mps2: float = 0.8
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class MissionWorld:
+    """What the mission controller reads besides odometry (latest values from the bus)."""
+
+    target: TrackEstimate | None
+    arm_angle_rad: float
+    contact_force_n: float
+
+
 @dataclass(frozen=True, slots=True)
 class StepResult:
     setpoint: Setpoint | None
@@ -64,12 +76,19 @@ class StepResult:
     state: ControlState
     changed: bool
     note: str = ""  # what the limit gate changed, if anything
+    mission: ControllerOutput | None = None  # this tick's mission step, when one ran
 
 
 class ControlCore:
-    def __init__(self, config: CoreConfig, plan: list[PlanStep]) -> None:
+    def __init__(
+        self, config: CoreConfig, plan: list[PlanStep], mission: MissionController | None = None
+    ) -> None:
         self.cfg = config
         self.plan_steps = plan
+        self.mission = mission
+        self._mission_cmds: list[MissionCommand] = []
+        self._mission_running = False  # a mission plan step is being flown (ACTIVE)
+        self.manual_rate_mps = 0.0
         self.mode = ControlMode.IDLE
         self.reason = "waiting for engage" if not config.auto_engage else "waiting for link and odometry"
         self.hold_p: Vec3 = ZERO3
@@ -147,6 +166,7 @@ class ControlCore:
         vehicle: VehicleStatus | None,
         link_ok: bool,
         command: OperatorCommand | None = None,
+        world: MissionWorld | None = None,
     ) -> StepResult:
         dt = 0.0 if self._last_t is None else max(0.0, min(0.1, t_s - self._last_t))
         self._last_t = t_s
@@ -192,10 +212,39 @@ class ControlCore:
                     requests.append(Request.OFFBOARD)
 
         sp: Setpoint | None = None
+        mission_out: ControllerOutput | None = None
+        if self._mission_running and self.mode is not ControlMode.ACTIVE and self.mission is not None:
+            # Left ACTIVE mid-mission (stale odometry, link, operator hold): the mission aborts, so a
+            # resume starts from ACQUIRE at the standoff, never half-way into an approach.
+            self.mission.abort(t_s, self.reason, link_ok, fresh is not None)
+            self._mission_running = False
+            changed = True
         if self.mode is ControlMode.ACTIVE and fresh is not None:
             assert self.runner is not None
             ref = self.runner.update(t_s, fresh.p_ned_m, dt)
-            if ref.failed:
+            if ref.mission and self.mission is not None:
+                if not self._mission_running:
+                    self._mission_running = True
+                    self.mission.start(fresh)
+                    self._mission_cmds.insert(0, MissionCommand(MissionCommandKind.ENGAGE, source="plan"))
+                w = world or MissionWorld(None, 0.0, math.nan)
+                cmds, self._mission_cmds = self._mission_cmds, []
+                mission_out = self.mission.step(
+                    t_s, fresh, w.target, w.arm_angle_rad, w.contact_force_n, link_ok, cmds, self.manual_rate_mps
+                )
+                if mission_out.mission.state is MissionState.DONE:
+                    self._mission_running = False
+                    self.runner.finish_mission_step(fresh.p_ned_m)
+                    self.hold_p = fresh.p_ned_m
+                    self.hold_yaw = yaw_from_quat(fresh.q_wxyz)
+                sp = mission_out.setpoint
+            elif ref.mission:
+                ref = replace(
+                    ref, mission=False, failed="plan has a mission step but no mission controller (perception off)"
+                )
+            if ref.mission:
+                pass
+            elif ref.failed:
                 changed |= self._enter_hold(ref.failed, fresh)
             elif ref.land:
                 requests.append(Request.LAND_MODE)
@@ -233,7 +282,7 @@ class ControlCore:
             step_name=runner.steps[runner.index].name if runner and runner.index < len(runner.steps) else "",
             hold_p_ned_m=self.hold_p,
         )
-        return StepResult(sp, tuple(requests), state, changed, note)
+        return StepResult(sp, tuple(requests), state, changed, note, mission_out)
 
     def _start_entering(self, t_s: float, odom: Odometry) -> bool:
         self.hold_p = odom.p_ned_m
@@ -242,7 +291,37 @@ class ControlCore:
         self._last_request_t.clear()
         return self._set(ControlMode.ENTERING, "streaming setpoints before offboard")
 
+    def _mission_command(self, cmd: OperatorCommand) -> MissionCommand | None:
+        """The mission's reading of an operator command (None: not a mission command)."""
+        K, MK = OperatorCommandKind, MissionCommandKind
+        x = cmd.extra
+        if cmd.kind is K.SELECT_TARGET:
+            return MissionCommand(MK.SELECT_TARGET, track_id=int(x.get("target_index", -1)), source=cmd.source)
+        if cmd.kind is K.SET_STANDOFF:
+            return MissionCommand(MK.SET_STANDOFF, standoff_m=float(x.get("standoff_m", math.nan)), source=cmd.source)
+        if cmd.kind is K.MANUAL_DISTANCE:
+            on = bool(x.get("manual", 0.0))
+            rate = float(x.get("distance_rate_mps", 0.0))
+            self.manual_rate_mps = rate if on and math.isfinite(rate) else 0.0
+            return MissionCommand(MK.MANUAL_DISTANCE_ON if on else MK.MANUAL_DISTANCE_OFF, source=cmd.source)
+        return None
+
     def _on_command(self, cmd: OperatorCommand, fresh: Odometry | None, requests: list[Request]) -> bool:
+        mc = self._mission_command(cmd)
+        if mc is not None:
+            if self.mission is None:
+                return self._set(self.mode, f"{cmd.kind} refused: no mission controller (perception off)")
+            self._mission_cmds.append(mc)
+            return False
+        if self._mission_running and self.mode is ControlMode.ACTIVE:
+            # While a mission step flies, engage and abort are the mission's: ABORT backs the tip
+            # off to the standoff and hovers (the core stays in offboard), ENGAGE starts a new run.
+            if cmd.kind is OperatorCommandKind.HOLD and not cmd.extra.get("autopilot_hold"):
+                self._mission_cmds.append(MissionCommand(MissionCommandKind.ABORT, source=cmd.source))
+                return False
+            if cmd.kind is OperatorCommandKind.ENGAGE:
+                self._mission_cmds.append(MissionCommand(MissionCommandKind.ENGAGE, source=cmd.source))
+                return False
         if cmd.kind is OperatorCommandKind.ENGAGE:
             self._engaged = True
             if self.mode in (ControlMode.HOLD, ControlMode.IDLE, ControlMode.DONE):

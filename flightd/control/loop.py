@@ -16,16 +16,21 @@ from typing import Any, Protocol
 
 from flightd.bus import Bus
 from flightd.clock import Clock
-from flightd.control.core import ControlCore, Request
+from flightd.control.core import ControlCore, MissionWorld, Request
 from flightd.log import get_logger
 from flightd.msgs import (
+    ContactSensor,
     ControlState,
+    MissionStatus,
     Odometry,
     OperatorCommand,
     OperatorCommandKind,
+    ServoState,
     Setpoint,
     VehicleStatus,
+    WallPlane,
 )
+from flightd.tracking.core import TrackEstimate
 
 log = get_logger("flightd.control")
 
@@ -70,6 +75,16 @@ class ControlTask:
         self.commands = bus.queue("operator_commands")
         self.t_setpoint = bus.topic("setpoint", Setpoint)
         self.t_state = bus.topic("control_state", ControlState)
+        # The mission's inputs (latest values) and outputs.
+        self.target = bus.topic("target_estimate", TrackEstimate)
+        self.servo = bus.topic("servo_state", ServoState)
+        self.contact = bus.topic("contact", ContactSensor)
+        self._planes = bus.topic("wall_plane", WallPlane).subscribe()
+        self.t_mission = bus.topic("mission_status", MissionStatus)
+        self.tracker_commands = bus.queue("tracker_commands")
+        self._last_mission_t = -math.inf
+        self._last_mission_state = ""
+        self.contact_timeout_s = 0.5  # an older force reading counts as unknown
         self.setpoint_period_s = 1.0 / setpoint_rate_hz
         self.odometry_timeout_s = odometry_timeout_s
         self.servo_angle_rad = servo_angle_rad
@@ -102,7 +117,10 @@ class ControlTask:
             t_s = max(t_s, odom.t_s)
         self._measure_rate(t_s)
         cmd = self.commands.get_nowait()
-        res = self.core.step(t_s, odom, self.vehicle.latest(), self.link.connected, cmd)
+        world = self._mission_world(t_s)
+        res = self.core.step(t_s, odom, self.vehicle.latest(), self.link.connected, cmd, world)
+        if res.mission is not None:
+            self._publish_mission(t_s, res.mission)
         self.steps += 1
         if res.changed:
             log.info(
@@ -147,6 +165,55 @@ class ControlTask:
         for req in res.requests:
             self._request(req)
         self._servo_keepalive()
+
+    def _mission_world(self, t_s: float) -> MissionWorld | None:
+        mission = self.core.mission
+        if mission is None:
+            return None
+        servo = self.servo.latest()
+        arm = servo.angle_rad if servo is not None else (self.servo_angle_rad or 0.0)
+        while (plane := self._planes.poll()) is not None:
+            mission.on_plane(plane, arm)
+        c = self.contact.latest()
+        force = c.force_n if c is not None and 0.0 <= t_s - c.t_s <= self.contact_timeout_s else math.nan
+        return MissionWorld(self.target.latest(), arm, force)
+
+    def _publish_mission(self, t_s: float, out: Any) -> None:
+        mo = out.mission
+        for e in mo.events:
+            log.info(
+                "mission state",
+                from_state=str(e.from_state),
+                state=str(e.to_state),
+                reason=e.reason,
+                t_s=round(e.t_s, 4),
+                wall_distance_m=_round(out.wall_distance_m),
+                align_error_m=_round(out.align_error_m),
+            )
+        for note in mo.notes:
+            log.warning("mission command refused", note=note)
+        if mo.select_track_id is not None:
+            self.tracker_commands.put(mo.select_track_id)
+        state = str(mo.state)
+        if state != self._last_mission_state or _elapsed(t_s, self._last_mission_t) >= STATE_PUBLISH_PERIOD_S:
+            self._last_mission_t = t_s
+            self._last_mission_state = state
+            tgt = self.target.latest()
+            self.t_mission.publish(
+                MissionStatus(
+                    t_s,
+                    state,
+                    mo.reason,
+                    mo.waiting_for,
+                    out.wall_distance_m,
+                    out.align_error_m,
+                    mo.distance_ref_m,
+                    out.contact,
+                    mo.manual_distance,
+                    mo.standoff_m,
+                    tgt.track_id if tgt is not None and tgt.valid else -1,
+                )
+            )
 
     def _measure_rate(self, t_s: float) -> None:
         t0, n = self._rate_window
@@ -212,6 +279,10 @@ class ControlTask:
             "limited": self.core.limited,
             "rejected_odometry": self.core.rejected_odometry,
         }
+
+
+def _round(x: float) -> float | None:
+    return round(x, 4) if math.isfinite(x) else None
 
 
 def _elapsed(t_s: float, last_s: float) -> float:

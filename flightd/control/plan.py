@@ -17,7 +17,7 @@ from flightd.msgs import ZERO3, Vec3
 
 @dataclass(frozen=True, slots=True)
 class PlanStep:
-    action: str  # takeoff | hold | move | land
+    action: str  # takeoff | hold | move | mission | land
     duration_s: float = 0.0
     altitude_m: float = 1.5
     offset_ned_m: Vec3 = ZERO3
@@ -46,6 +46,7 @@ class Reference:
     finished: bool = False
     land: bool = False  # the plan asks the autopilot to land
     failed: str = ""  # a step timed out: why
+    mission: bool = False  # the mission controller flies this step; the reference holds
 
 
 class PlanRunner:
@@ -57,6 +58,12 @@ class PlanRunner:
         self._speed = 0.0  # reference speed along the current leg
         self._goal: Vec3 | None = None
         self._step_t0: float | None = None
+        self._mission_done = False
+
+    def finish_mission_step(self, p_ned_m: Vec3) -> None:
+        """The mission reports DONE: the plan goes on from where the vehicle is."""
+        self.ref_p = p_ned_m
+        self._mission_done = True
 
     def restart_from(self, p_ned_m: Vec3) -> None:
         """Resume the current step from p (after a hold): the reference restarts where the vehicle is."""
@@ -81,6 +88,12 @@ class PlanRunner:
             elapsed = t_s - self._step_t0
             if step.action == "land":
                 return Reference(self.ref_p, ZERO3, self.index, step.name, finished=True, land=True)
+            if step.action == "mission":
+                if self._mission_done:
+                    self._mission_done = False
+                    self._next()
+                    continue
+                return Reference(self.ref_p, ZERO3, self.index, step.name, mission=True)
             if step.action == "hold":
                 if elapsed >= step.duration_s:
                     self._next()

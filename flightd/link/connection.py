@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -35,7 +36,7 @@ from flightd.link.signing import SigningConfig
 from flightd.link.transport import Transport, _ReconnectingStream, make_transport
 from flightd.link.url import LinkUrl, parse_url
 from flightd.log import get_logger
-from flightd.msgs import Autopilot, LinkStatus, Odometry, ServoState, Setpoint, VehicleStatus
+from flightd.msgs import Autopilot, ContactSensor, LinkStatus, Odometry, ServoState, Setpoint, VehicleStatus
 
 log = get_logger("flightd.link")
 
@@ -112,6 +113,7 @@ class MavlinkConnection:
         self.t_vehicle = bus.topic("vehicle_status", VehicleStatus)
         self.t_link = bus.topic("link_status", LinkStatus)
         self.t_servo = bus.topic("servo_state", ServoState)
+        self.t_contact = bus.topic("contact", ContactSensor)
         self._streams_ok = False
         self._last_odom_count = 0
 
@@ -200,6 +202,11 @@ class MavlinkConnection:
         if kind == "STATUSTEXT":
             text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else str(msg.text)
             log.info("autopilot says", text=text, severity=int(msg.severity))
+            return
+        if kind == "NAMED_VALUE_FLOAT":
+            name = msg.name.decode(errors="replace") if isinstance(msg.name, bytes) else str(msg.name)
+            if name.rstrip("\x00") == "EE_FORCE" and math.isfinite(float(msg.value)):
+                self.t_contact.publish(ContactSensor(self.clock.now_s(), float(msg.value)))
             return
         if kind == "SERVO_OUTPUT_RAW":
             inst = self.config.servo.servo_instance

@@ -58,6 +58,7 @@ from flightd.mission.core import (
     TARGET_STATES,
     DistanceMode,
     MissionCommand,
+    MissionCommandKind,
     MissionConfig,
     MissionCore,
     MissionInputs,
@@ -191,6 +192,24 @@ class MissionController:
         self.q_cmd = odom.q_wxyz
         self.w_cmd = np.asarray(odom.w_frd_radps, dtype=np.float64).copy()
         reset_all(self.policies)
+
+    def abort(self, t_s: float, reason: str, link_ok: bool, odometry_fresh: bool) -> None:
+        """The control core left the mission (hold): abort it, so a resume starts from ACQUIRE."""
+        self.core.step(
+            MissionInputs(
+                t_s=t_s,
+                target_valid=False,
+                target_state=TargetState.NEVER_SEEN,
+                wall_distance_m=math.nan,
+                align_error_m=math.nan,
+                link_ok=link_ok,
+                odometry_fresh=odometry_fresh,
+                limits_ok=True,
+                commands=(MissionCommand(MissionCommandKind.ABORT, source=f"control: {reason}"),),
+            )
+        )
+        self.q_cmd = None
+        self._last_t = None
 
     # --- the step ---------------------------------------------------------------------------------
 

@@ -38,6 +38,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from flightd.link.codec import MAVLinkMessage, mavlink
 from flightd.link.modes import (
     Px4AutoSubMode,
@@ -47,6 +49,7 @@ from flightd.link.modes import (
     px4_split_custom_mode,
 )
 from flightd.log import get_logger
+from flightd.perception.extrinsics import rot_from_quat
 from flightd.sim.contact import WallContact
 from flightd.sim.scenario import (
     AutopilotConfig,
@@ -81,6 +84,7 @@ LINK_GCS = 1  # ground-station link (QGC / MAVProxy on 14550)
 LINK_NAMES = ("offboard", "gcs")
 
 NAN = float("nan")
+LANDING_TARGET_FRESH_S = 0.3  # the truth log pairs a LANDING_TARGET this recent with the true target
 FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces (PX4, ArduPilot)
 LAND_DETECT_S = 0.3  # touching the ground this long before the land detector says "landed"
 TAKEOFF_DONE_M = 0.15  # AUTO.TAKEOFF hands over to AUTO.LOITER this close to its altitude
@@ -257,6 +261,7 @@ class Autopilot:
         self.vehicle = Vehicle(scenario.vehicle, scenario.wind, scenario.odometry, self.seed, contact_force)
         self.servo = ServoActuator(scenario.servo)
         self.contact: WallContact | None = None  # set by attach_contact(): the tip touching the wall
+        self._landing_target: tuple[float, Vec3] | None = None  # (sim time, body FRD) of the last one
         self.step_us = self.vehicle.step_us
         self.dt_s = self.vehicle.dt_s
         self.streams = [
@@ -346,13 +351,13 @@ class Autopilot:
             "SET_MODE": self._on_set_mode,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
             "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
+            "LANDING_TARGET": self._on_landing_target,
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
             "PARAM_REQUEST_LIST": self._on_param_request_list,
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "MISSION_REQUEST_LIST": self._on_mission_request_list,
-            "LANDING_TARGET": self._on_companion_estimate,
             "VISION_POSITION_ESTIMATE": self._on_companion_estimate,
             "ODOMETRY": self._on_companion_estimate,
         }
@@ -416,7 +421,17 @@ class Autopilot:
         if self.contact is None:
             return {}
         c = self.contact.truth()
-        return {
+        extra: dict[str, Any] = {}
+        holes = self.contact.hole_centres_world()
+        if len(holes):
+            v = self.vehicle
+            R = rot_from_quat(v.q)
+            true_b = R.T @ (holes[0] - np.asarray(v.p_ned_m))
+            extra["target_true_body_m"] = [round(float(x), 5) for x in true_b]
+        lt = self._landing_target
+        if lt is not None and self.t_s - lt[0] <= LANDING_TARGET_FRESH_S:
+            extra["target_est_body_m"] = [round(x, 5) for x in lt[1]]
+        return extra | {
             "tip_ned_m": [round(x, 5) for x in c.p_tip_ned_m],
             "contact_force_n": round(c.force_n, 4),
             "touching": c.touching,
@@ -816,6 +831,12 @@ class Autopilot:
         )
         self._pos_sp_t_s = self.t_s
         self._of_hold_p = None
+        return []
+
+    def _on_landing_target(self, msg: MAVLinkMessage, link: int) -> list[Out]:
+        """The companion's target estimate (body FRD): kept for the truth log, to score the tracker."""
+        if int(msg.frame) == 12 and int(getattr(msg, "position_valid", 0)):
+            self._landing_target = (self.t_s, (float(msg.x), float(msg.y), float(msg.z)))
         return []
 
     def _on_set_attitude_target(self, msg: MAVLinkMessage, link: int) -> list[Out]:

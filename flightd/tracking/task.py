@@ -76,6 +76,7 @@ class TrackingTask:
         self._det = bus.topic("detections_3d", Detections3D).subscribe()
         self._last_lt_s = -math.inf
         self.landing_targets_sent = 0
+        self.selections = bus.queue("tracker_commands")  # track ids the mission asks to follow
 
     def _arm_angle(self) -> float:
         s = self.servo.latest()
@@ -96,6 +97,8 @@ class TrackingTask:
             self.tracker.on_detections(d3, self.rig.T_body_cam(self._arm_angle()))
 
     def on_odometry(self, odo: Odometry) -> TrackEstimate:
+        while (track_id := self.selections.get_nowait()) is not None:
+            self.tracker.select(int(track_id))
         self.tracker.on_odometry(odo)
         est = self.tracker.predict(odo.t_s)
         self.t_est.publish(est)

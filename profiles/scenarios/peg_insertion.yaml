@@ -1,0 +1,25 @@
+# flightd sim scenario of the main job (`flightd demo`): the thesis-calibrated wall scene (the blob
+# detector's realistic outlier rate, see thesis_eval.yaml) with indoor wind gusts, odometry noise and
+# drift at their defaults, the wall 3 m north, the vehicle on the ground at the origin (the tip 2 m
+# from the wall once airborne). Everything not given keeps its default (default.yaml).
+name: peg_insertion
+seed: 0
+wind:
+  gust_std_mps: 0.3              # drafts near a wall: ~0.075 m/s^2 of gust acceleration through drag
+  gust_tau_s: 2.0
+scene:
+  targets:
+    - rim_width_m: 0.001
+      rim_albedo: 0.35
+      hole_wall_albedo: 0.12
+      hole_wall_opening_albedo: 0.8
+  distractors:
+    dark_dots:
+      density_per_m2: 2.5
+      diameter_m: [0.0015, 0.01]
+    markers:
+      density_per_m2: 0.4
+    plug_remnants:
+      density_per_m2: 1.2
+    screw_holes:
+      density_per_m2: 1.0
