@@ -238,7 +238,7 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
     )
     sensors = make_sensors(profile, bus, clock)
     perception = make_perception(profile, bus) if profile.perception.enabled else None
-    recorder = RecorderTask(bus, profile.record.directory)
+    recorder = RecorderTask(bus, profile.record.directory, replay_inputs=profile.record.replay_inputs)
     link.raw_listeners.append(recorder.on_mavlink)
     tracking = None
     if profile.perception.enabled:
@@ -335,7 +335,9 @@ def make_sensors(profile: Profile, bus: Bus, clock: LinkClock) -> list[Any]:
     return out
 
 
-def make_perception(profile: Profile, bus: Bus) -> PerceptionTask:
+def make_perception(
+    profile: Profile, bus: Bus, *, timer: Callable[[], float] = time.perf_counter
+) -> PerceptionTask:
     p = profile.perception
     cam = camera_model(profile)
     rig = RigExtrinsics(p.rig)
@@ -345,5 +347,9 @@ def make_perception(profile: Profile, bus: Bus) -> PerceptionTask:
     else:
         depth = NormalEstimation(p.depth.plane, cam, rig)
     return PerceptionTask(
-        bus, make_detector(p.detector), depth, p.depth, math.radians(profile.servo.initial_angle_deg)
+        bus,
+        make_detector(p.detector, timer=timer),
+        depth,
+        p.depth,
+        math.radians(profile.servo.initial_angle_deg),
     )

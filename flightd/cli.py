@@ -1,5 +1,5 @@
 """`flightd` command line: run (the daemon), sim (simulated autopilot), demo (the main job),
-check (validate a profile), params (list every profile parameter with unit and range)."""
+replay (rerun perception and tracking on a recording), check (validate a profile), params (list every profile parameter with unit and range)."""
 
 from __future__ import annotations
 
@@ -117,6 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         from flightd.sim.main import main as sim_main
 
         return sim_main(argv[1:])
+    if argv and argv[0] == "replay":
+        from flightd.replay import main as replay_main
+
+        return replay_main(argv[1:])
     if argv and argv[0] == "demo":
         from flightd.demo import main as demo_main
 
@@ -131,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     r.set_defaults(fn=cmd_run)
     sub.add_parser("sim", help="simulated autopilot (flightd sim --help)")
     sub.add_parser("demo", help="the simulated end-to-end mission (flightd demo --help)")
+    sub.add_parser("replay", help="rerun perception and tracking on a recording (flightd replay --help)")
     c = sub.add_parser("check", help="validate profiles")
     c.add_argument("profiles", nargs="+")
     c.set_defaults(fn=cmd_check)

@@ -170,6 +170,11 @@ class PerceptionSection:
 class RecordSection:
     directory: str = param("flights", doc="where recordings (.mcap + .tlog) are written")
     autostart: bool = param(False, doc="start recording at start-up (else: operator record start)")
+    replay_inputs: bool = param(
+        False,
+        doc="also write every camera and ToF frame losslessly (raw arrays, zstd chunks) so "
+        "`flightd replay` reruns perception bit for bit; large files",
+    )
 
 
 @dataclass(frozen=True)

@@ -81,11 +81,30 @@ class PerceptionTask:
             dets = await loop.run_in_executor(
                 self._det_pool, self.detector.detect, frame.image, frame.t_s, frame.frame_id
             )
-            self.t_det.publish(dets)
-            d3 = self.lookup.lift(dets)
-            self.points_total += len(d3.points)
-            self.points_valid += sum(1 for p in d3.points if p.valid)
-            self.t_det3.publish(d3)
+            self._publish_detections(dets)
+
+    def process_camera(self, frame: CameraFrame) -> Detections3D:
+        """One camera frame on the calling thread (replay: no executor, nothing reordered)."""
+        return self._publish_detections(self.detector.detect(frame.image, frame.t_s, frame.frame_id))
+
+    def process_tof(self, tof: ToFFrame) -> bool:
+        """One ToF frame on the calling thread (replay); False when depth failed for it."""
+        try:
+            result = self._depth_of(tof, self.arm_angle_for(None))
+        except Exception:  # as in the live loop: a bad cloud must not stop depth for the next one
+            self.depth_errors += 1
+            log.exception("depth failed", frame_id=tof.frame_id)
+            return False
+        self._publish_depth(result)
+        return True
+
+    def _publish_detections(self, dets: Detections) -> Detections3D:
+        self.t_det.publish(dets)
+        d3 = self.lookup.lift(dets)
+        self.points_total += len(d3.points)
+        self.points_valid += sum(1 for p in d3.points if p.valid)
+        self.t_det3.publish(d3)
+        return d3
 
     async def _tof_loop(self) -> None:
         loop = asyncio.get_running_loop()
@@ -99,10 +118,13 @@ class PerceptionTask:
                 self.depth_errors += 1
                 log.exception("depth failed", frame_id=tof.frame_id)
                 continue
-            self.depth_frames += 1
-            self.lookup.push(result)
-            if isinstance(result, PlaneDepth):
-                self.t_plane.publish(result.plane)
+            self._publish_depth(result)
+
+    def _publish_depth(self, result: Any) -> None:
+        self.depth_frames += 1
+        self.lookup.push(result)
+        if isinstance(result, PlaneDepth):
+            self.t_plane.publish(result.plane)
 
     def _depth_of(self, tof: ToFFrame, angle: float) -> Any:
         if isinstance(self.depth, DepthFusion):

@@ -4,6 +4,10 @@ Each topic becomes an MCAP channel with JSON message encoding and a JSON schema.
 knows are written in its own schemas, so its panels show them without set-up:
 - CameraFrame -> `foxglove.CompressedImage` (JPEG), ToFFrame -> `foxglove.PointCloud` (float32 x y z),
 - Odometry -> `foxglove.PoseInFrame` on `/odometry` (plus the full message on `/odometry/raw`).
+With `replay_inputs=True` every camera and ToF frame is also written losslessly on `/replay/camera`
+and `/replay/tof` (flightd.record.frames: the exact array and its original timestamp), which is what
+`flightd replay` reruns perception and tracking on; odometry and servo feedback replay from their
+JSON channels, whose floats round-trip exactly.
 Everything else (setpoints, detections, control states...) is written field by field under a
 `flightd.<Type>` schema derived from the dataclass.
 
@@ -26,8 +30,12 @@ import cv2
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from flightd.record.frames import ENCODING as FRAME_ENCODING
+from flightd.record.frames import encode_frame
+
 FLUSH_PERIOD_S = 1.0  # what a kill -9 can lose at most
 JPEG_QUALITY = 90
+REPLAY_PREFIX = "/replay"  # lossless input channels: /replay/camera, /replay/tof
 
 FOXGLOVE_COMPRESSED_IMAGE = {
     "type": "object",
@@ -91,13 +99,16 @@ def to_jsonable(v: Any) -> Any:
 
 
 def _schema_of(obj: Any) -> dict[str, Any]:
-    props = {f.name: {} for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj) else {}
+    props: dict[str, Any] = {f.name: {} for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj) else {}
     return {"type": "object", "title": type(obj).__name__, "properties": props}
 
 
 class McapRecorder:
-    def __init__(self, path: str | Path, *, flush_period_s: float = FLUSH_PERIOD_S) -> None:
+    def __init__(
+        self, path: str | Path, *, flush_period_s: float = FLUSH_PERIOD_S, replay_inputs: bool = False
+    ) -> None:
         self.path = Path(path)
+        self.replay_inputs = replay_inputs
         self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115  (owned until close())
         self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=4 * 1024 * 1024)
         self._writer.start(profile="", library="flightd")
@@ -109,27 +120,29 @@ class McapRecorder:
         self.messages = 0
         self.closed = False
 
-    def _channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> int:
+    def _channel(self, topic: str, schema_name: str, schema: dict[str, Any] | None) -> int:
         if topic not in self._channels:
-            sid = self._schemas.get(schema_name)
-            if sid is None:
-                sid = self._writer.register_schema(schema_name, "jsonschema", json.dumps(schema).encode())
-                self._schemas[schema_name] = sid
-            self._channels[topic] = self._writer.register_channel(topic, "json", sid)
+            if schema is None:  # binary replay frames: schemaless, their own message encoding
+                self._channels[topic] = self._writer.register_channel(topic, FRAME_ENCODING, 0)
+            else:
+                sid = self._schemas.get(schema_name)
+                if sid is None:
+                    sid = self._writer.register_schema(schema_name, "jsonschema", json.dumps(schema).encode())
+                    self._schemas[schema_name] = sid
+                self._channels[topic] = self._writer.register_channel(topic, "json", sid)
             self._seq[topic] = 0
         return self._channels[topic]
 
     def _write(
-        self, topic: str, schema_name: str, schema: dict[str, Any], payload: dict[str, Any], t_s: float
+        self, topic: str, schema_name: str, schema: dict[str, Any] | None, payload: Any, t_s: float
     ) -> None:
         if self.closed:
             return
         ch = self._channel(topic, schema_name, schema)
         t_ns = int(max(0.0, t_s) * 1e9) if math.isfinite(t_s) else 0
         self._seq[topic] += 1
-        self._writer.add_message(
-            ch, log_time=t_ns, data=json.dumps(payload).encode(), publish_time=t_ns, sequence=self._seq[topic]
-        )
+        data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
+        self._writer.add_message(ch, log_time=t_ns, data=data, publish_time=t_ns, sequence=self._seq[topic])
         self.messages += 1
         if (
             not math.isfinite(self._last_flush_s)
@@ -147,6 +160,8 @@ class McapRecorder:
         """Write one bus message (its own `t_s` is the log time)."""
         t_s = float(getattr(msg, "t_s", 0.0))
         kind = type(msg).__name__
+        if self.replay_inputs and kind in ("CameraFrame", "ToFFrame"):
+            self._write_replay_input(topic, msg, kind)
         if kind == "CameraFrame":
             ok, jpg = cv2.imencode(".jpg", msg.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
             if ok:
@@ -204,6 +219,18 @@ class McapRecorder:
             topic = f"{topic}/raw"
         self._write(topic, f"flightd.{kind}", _schema_of(msg), to_jsonable(msg), t_s)
 
+    def _write_replay_input(self, topic: str, msg: Any, kind: str) -> None:
+        header: dict[str, Any] = {"t_s": float(msg.t_s), "frame_id": int(msg.frame_id)}
+        if kind == "CameraFrame":
+            header["kind"] = "rgb"
+            angle = msg.arm_angle_rad
+            header["arm_angle_rad"] = float(angle) if angle is not None and math.isfinite(angle) else None
+            array = msg.image
+        else:
+            header["kind"] = "tof"
+            array = msg.points_m
+        self._write(f"{REPLAY_PREFIX}{topic}", "", None, encode_frame(header, array), float(msg.t_s))
+
     def close(self) -> None:
         if not self.closed:
             self._writer.finish()
@@ -220,13 +247,18 @@ def read_messages(path: str | Path) -> list[tuple[str, int, dict[str, Any]]]:
 
     out: list[tuple[str, int, dict[str, Any]]] = []
     channels: dict[int, str] = {}
+    binary: set[int] = set()
     with open(path, "rb") as f:
         reader = StreamReader(f, skip_magic=False, emit_chunks=False)
         try:
             for rec in reader.records:
                 if isinstance(rec, Channel):
                     channels[rec.id] = rec.topic
+                    if rec.message_encoding != "json":
+                        binary.add(rec.id)
                 elif isinstance(rec, Message):
+                    if rec.channel_id in binary:
+                        continue  # replay frames: flightd.record.replay reads those
                     out.append((channels.get(rec.channel_id, "?"), rec.log_time, json.loads(rec.data)))
                 elif isinstance(rec, Chunk):
                     continue

@@ -33,12 +33,21 @@ DEFAULT_TOPICS = (
     "detections_3d",
     "wall_plane",
     "servo_state",
+    "target_estimate",
 )
 
 
 class RecorderTask:
-    def __init__(self, bus: Bus, directory: str | Path, topics: tuple[str, ...] = DEFAULT_TOPICS) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        directory: str | Path,
+        topics: tuple[str, ...] = DEFAULT_TOPICS,
+        *,
+        replay_inputs: bool = False,
+    ) -> None:
         self.bus = bus
+        self.replay_inputs = replay_inputs  # also write camera / ToF losslessly for `flightd replay`
         self.dir = Path(directory)
         self.topics = topics
         self.mcap: McapRecorder | None = None
@@ -56,7 +65,7 @@ class RecorderTask:
             return self.mcap.path
         self.dir.mkdir(parents=True, exist_ok=True)
         stem = time.strftime("flight-%Y%m%d-%H%M%S")
-        self.mcap = McapRecorder(self.dir / f"{stem}.mcap")
+        self.mcap = McapRecorder(self.dir / f"{stem}.mcap", replay_inputs=self.replay_inputs)
         self.tlog = TlogWriter(self.dir / f"{stem}.tlog")
         for name in self.topics:
             topic = self.bus.find(name)  # only topics this build publishes

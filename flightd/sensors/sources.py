@@ -25,7 +25,7 @@ import json
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -191,9 +191,12 @@ class OpenCVCamera(FrameSourceBase):
 
 
 class ReplaySource(FrameSourceBase):
-    """Plays `frames.jsonl` ({"kind": "rgb"|"tof", "frame_id", "t_s", "file"}) from a directory.
+    """Plays recorded frames: a directory with `frames.jsonl` ({"kind": "rgb"|"tof", "frame_id",
+    "t_s", "file"}), or a flight recording (`.mcap`) made with `record.replay_inputs: true`, whose
+    lossless `/replay/camera` and `/replay/tof` frames keep their original timestamps.
 
     `speed` scales the pauses between frames (0 = as fast as possible, for deterministic reruns).
+    `deliver(msg)` publishes one frame at once: `flightd replay` steps the pipeline with it.
     """
 
     def __init__(
@@ -202,30 +205,57 @@ class ReplaySource(FrameSourceBase):
         super().__init__(bus, "replay", now_s, 30.0)
         self.dir = Path(directory)
         self.speed = speed
+        self.index: list[dict[str, Any]] = []
+        if self.dir.suffix == ".mcap":
+            if not self.dir.is_file():
+                raise FileNotFoundError(f"replay: {self.dir} not found")
+            return
         index = self.dir / "frames.jsonl"
         if not index.exists():
             raise FileNotFoundError(f"replay: {index} not found")
         self.index = [json.loads(line) for line in index.read_text().splitlines() if line.strip()]
 
-    async def run(self) -> None:
+    def frames(self) -> Iterator[CameraFrame | ToFFrame | None]:
+        """The recorded frames in order (None for one that could not be read, counted)."""
+        if self.dir.suffix == ".mcap":
+            from flightd.record.inputs import CAMERA, TOF, read_inputs
+
+            for _kind, msg in read_inputs(self.dir, (CAMERA, TOF)):
+                yield msg
+            return
         import cv2
 
-        t_prev: float | None = None
         for row in self.index:
-            if t_prev is not None and self.speed > 0:
-                await asyncio.sleep(max(0.0, (row["t_s"] - t_prev) / self.speed))
-            t_prev = row["t_s"]
             path = self.dir / row["file"]
             try:
                 data = np.load(path) if path.suffix == ".npy" else cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             except (OSError, ValueError) as e:
                 log.warning("replay frame unreadable", file=str(path), error=str(e))
                 (self.rgb if row["kind"] == "rgb" else self.tof).rejected += 1
+                yield None
                 continue
             if row["kind"] == "rgb":
-                self.deliver_rgb(int(row["frame_id"]), float(row["t_s"]), data, row.get("arm_angle_rad"))
+                yield CameraFrame(
+                    float(row["t_s"]), int(row["frame_id"]), data, arm_angle_rad=row.get("arm_angle_rad")
+                )
             else:
-                self.deliver_tof(int(row["frame_id"]), float(row["t_s"]), data)
+                yield ToFFrame(float(row["t_s"]), int(row["frame_id"]), data)
+
+    def deliver(self, msg: CameraFrame | ToFFrame) -> bool:
+        """Validate, count and publish one recorded frame now; False when it was rejected."""
+        if isinstance(msg, CameraFrame):
+            return self.deliver_rgb(msg.frame_id, msg.t_s, msg.image, msg.arm_angle_rad)
+        return self.deliver_tof(msg.frame_id, msg.t_s, msg.points_m)
+
+    async def run(self) -> None:
+        t_prev: float | None = None
+        for msg in self.frames():
+            if msg is None:
+                continue
+            if t_prev is not None and self.speed > 0:
+                await asyncio.sleep(max(0.0, (msg.t_s - t_prev) / self.speed))
+            t_prev = msg.t_s
+            self.deliver(msg)
             await asyncio.sleep(0)
         self.rgb.ended = self.tof.ended = True
 

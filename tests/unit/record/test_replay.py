@@ -1,0 +1,189 @@
+"""Deterministic replay: lossless replay inputs in the recording, the same digest on every rerun,
+a different tracker variant giving different estimates, and the live detections reproduced."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import math
+
+import numpy as np
+import pytest
+
+from flightd.bus import Bus
+from flightd.cli import main as flightd_main
+from flightd.msgs import CameraFrame, Odometry, ToFFrame
+from flightd.record.inputs import CAMERA, ODOMETRY, TOF, ReplayLogError, read_inputs
+from flightd.record.mcap_log import McapRecorder, read_messages
+from flightd.record.task import RecorderTask
+from flightd.replay import Replay, replay_file
+from flightd.sensors.sources import ReplaySource
+
+from . import replay_scene as scene
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    return scene.record(tmp_path_factory.mktemp("replay") / "flight.mcap")
+
+
+def test_replay_inputs_are_stored_losslessly_with_their_timestamps(tmp_path):
+    # Given a frame with NaN holes and an image with full-range values
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    pts = rng.normal(0, 1, (6, 8, 3)).astype(np.float32)
+    pts[1, 2] = np.nan
+    path = tmp_path / "f.mcap"
+    rec = McapRecorder(path, replay_inputs=True)
+    rec.record("/camera", CameraFrame(1.2345678901234, 7, img, arm_angle_rad=0.25))
+    rec.record("/tof", ToFFrame(1.3, 8, pts))
+    rec.close()
+    # When it is read back
+    got = dict(read_inputs(path))
+    # Then every value, NaN included, and the original stamps come back exactly
+    cam, tof = got[CAMERA], got[TOF]
+    assert cam.t_s == 1.2345678901234 and cam.frame_id == 7 and cam.arm_angle_rad == 0.25
+    assert np.array_equal(cam.image, img) and cam.image.dtype == np.uint8
+    assert np.array_equal(tof.points_m, pts, equal_nan=True) and tof.points_m.dtype == np.float32
+    # and the Foxglove-viewable channels are still written beside them
+    topics = {t for t, _, _ in read_messages(path)}
+    assert {"/camera", "/tof"} <= topics
+
+
+def test_without_replay_inputs_only_the_viewable_channels_are_written(tmp_path):
+    path = tmp_path / "f.mcap"
+    rec = McapRecorder(path)
+    rec.record("/camera", CameraFrame(1.0, 1, np.zeros((8, 8, 3), np.uint8)))
+    rec.close()
+    assert list(read_inputs(path, (CAMERA, TOF))) == []
+    assert flightd_main(["replay", str(path)]) == 2
+
+
+def test_two_replays_of_one_flight_give_the_same_digest_and_bytes(flight, tmp_path):
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    sa = replay_file(scene.profile(), flight, str(a))
+    sb = replay_file(scene.profile(), flight, str(b))
+    assert sa.sha256 == sb.sha256
+    assert a.read_bytes() == b.read_bytes()
+    # the digest is the SHA-256 of the JSON lines written
+    assert hashlib.sha256(a.read_bytes()).hexdigest() == sa.sha256
+    # and there was something to be deterministic about: hits with depth and confirmed tracks
+    assert sa.inputs[CAMERA] == 30 and sa.inputs[ODOMETRY] == 600
+    assert sa.detections == 90 and sa.points_valid == 90
+    assert sa.estimates_valid > 100 and sa.tracks_confirmed == 3
+
+
+def test_a_different_tracker_update_gives_other_estimates_on_the_same_flight(flight):
+    kde = replay_file(scene.profile(update="kde_average"), flight)
+    kalman = replay_file(scene.profile(update="kalman"), flight)
+    kalman_again = replay_file(scene.profile(update="kalman"), flight)
+    assert kalman.sha256 == kalman_again.sha256
+    assert kde.sha256 != kalman.sha256
+    # same detections (same detector), only the estimates differ
+    assert kde.detections == kalman.detections
+
+
+def _estimates(profile, flight):
+    out = []
+    Replay(profile, flight).run(lambda topic, m: out.append(m) if topic == "target_estimate" else None)
+    return [e for e in out if e.valid]
+
+
+def test_the_variants_differ_in_the_estimates_themselves(flight):
+    a = _estimates(scene.profile(update="replace"), flight)
+    b = _estimates(scene.profile(update="average"), flight)
+    assert a and b
+    diff = max(math.dist(x.p_world_ned_m, y.p_world_ned_m) for x, y in zip(a, b, strict=False))
+    assert diff > 1e-4  # replace follows each jittered hit, average smooths them
+
+
+async def test_replay_reproduces_the_detections_the_live_pipeline_published(tmp_path):
+    """A live run (async perception task, executor thread, recorder task) on the same frames, then
+    a replay of its recording: every frame the live detector processed gets identical hits."""
+    from flightd.app import make_perception
+
+    profile = scene.profile()
+    bus = Bus()
+    perception = make_perception(profile, bus)
+    recorder = RecorderTask(bus, tmp_path, ("camera", "tof", "odometry", "detections"), replay_inputs=True)
+    odo = bus.topic("odometry", Odometry)
+    cam, tof = bus.topic("camera", CameraFrame), bus.topic("tof", ToFFrame)
+    task = asyncio.create_task(perception.run())
+    path = recorder.start()
+    rng = np.random.default_rng(11)
+    try:
+        for i in range(10):
+            t = 5.0 + i * 0.1
+            odo.publish(Odometry(t, (0.0, 0.0, -1.5), (0.0,) * 3, (1.0, 0.0, 0.0, 0.0), (0.0,) * 3))
+            tof.publish(ToFFrame(t, i, scene.cloud()))
+            await asyncio.sleep(0.05)
+            cam.publish(CameraFrame(t + 0.001, i, scene.image(rng), arm_angle_rad=0.0))
+            await asyncio.sleep(0.1)
+    finally:
+        task.cancel()
+        await recorder.stop()
+    live = {m["frame_id"]: m["items"] for topic, _, m in read_messages(path) if topic == "/detections"}
+    replayed: dict[int, list] = {}
+
+    def keep(topic, msg):
+        if topic == "detections":
+            replayed[msg.frame_id] = json.loads(json.dumps([vars_of(d) for d in msg.items]))
+
+    summary = Replay(profile, path).run(keep)
+    assert summary.inputs[CAMERA] == 10
+    assert len(live) >= 8  # the live recorder may skip a value it was too slow for, never most
+    for fid, items in live.items():
+        assert replayed[fid] == items, fid
+
+
+def vars_of(d):
+    return {k: getattr(d, k) for k in ("u_px", "v_px", "size_px", "confidence", "class_id")}
+
+
+def test_a_file_that_is_no_recording_is_a_clear_error(tmp_path, capsys):
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(ReplayLogError, match="not an MCAP"):
+        list(read_inputs(bad))
+    assert flightd_main(["replay", str(bad)]) == 2
+    assert "not an MCAP" in capsys.readouterr().err
+    assert flightd_main(["replay", str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_the_cli_prints_a_json_summary(flight, capsys, tmp_path):
+    prof = tmp_path / "p.yaml"
+    prof.write_text(
+        json.dumps(
+            {
+                "camera": {
+                    "width_px": 320,
+                    "height_px": 240,
+                    "fx": 300.0,
+                    "fy": 300.0,
+                    "cx": 159.5,
+                    "cy": 119.5,
+                    "k": [0, 0, 0, 0],
+                },
+                "perception": {
+                    "enabled": True,
+                    "detector": {"blob": {"min_area_px2": 20, "max_area_px2": 400}},
+                    "depth": {"method": "plane"},
+                    "tracking": {"init_min_points": 3, "new_track_min_hits": 3},
+                },
+            }
+        )
+    )
+    assert flightd_main(["replay", str(flight), "--profile", str(prof), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["sha256"] == replay_file(scene.profile(), flight).sha256
+    assert summary["frames"] == 30
+
+
+def test_replay_source_plays_an_mcap_recording_through_the_bus(flight):
+    bus = Bus()
+    src = ReplaySource(bus, flight, now_s=lambda: 0.0, speed=0)
+    asyncio.run(src.run())
+    assert src.rgb.received == 30 and src.tof.received == 30 and src.rgb.ended
