@@ -217,3 +217,65 @@ class TestBus:
         stats = {s.name: s for s in bus.stats()}
         assert set(stats) == {"a", "b", "cmd"}
         assert (stats["a"].published, stats["b"].published, stats["cmd"].published) == (1, 0, 1)
+
+
+class FakeMonotonic:
+    def __init__(self, t: float = 100.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class TestTopStatistics:
+    def test_rate_over_the_last_second_and_age_of_the_last_message(self) -> None:
+        clock = FakeMonotonic()
+        bus = Bus(now=clock)
+        topic = bus.topic("odometry", Sample)
+        # Given 200 Hz for two seconds
+        for i in range(400):
+            topic.publish(Sample(t_s=i / 200, value=i))
+            clock.t += 0.005
+        (row,) = bus.top()
+        # Then the rate is 200 Hz, the newest message is one period old, everything counted
+        assert row["rate_hz"] == pytest.approx(200.0, abs=2.0)
+        assert row["age_s"] == pytest.approx(0.005)
+        assert row["published"] == 400 and row["dropped"] == 0
+        assert row["last_t_s"] == pytest.approx(399 / 200)
+
+    def test_a_silent_topic_decays_to_zero_and_ages(self) -> None:
+        clock = FakeMonotonic()
+        bus = Bus(now=clock)
+        topic = bus.topic("camera", Sample)
+        for i in range(30):
+            topic.publish(Sample(t_s=i / 30, value=i))
+            clock.t += 1 / 30
+        assert bus.top()[0]["rate_hz"] == pytest.approx(30.0, abs=1.5)
+        clock.t += 0.5
+        assert 0.0 < bus.top()[0]["rate_hz"] < 30.0
+        clock.t += 2.0
+        row = bus.top()[0]
+        assert row["rate_hz"] == 0.0 and row["age_s"] == pytest.approx(2.5 + 1 / 30, abs=1e-3)
+
+    def test_rates_of_changing_frequency_follow_within_a_window(self) -> None:
+        clock = FakeMonotonic(0.0)
+        stats = Topic("x", Sample, now=clock).stats
+        for _ in range(100):  # 100 Hz
+            stats.on_publish(clock.t)
+            clock.t += 0.01
+        for _ in range(200):  # then 10 Hz for 20 s
+            stats.on_publish(clock.t)
+            clock.t += 0.1
+        assert stats.rate_hz(clock.t) == pytest.approx(10.0, abs=1.0)
+
+    def test_queues_and_never_published_topics_are_listed(self) -> None:
+        clock = FakeMonotonic()
+        bus = Bus(now=clock)
+        bus.topic("quiet", Sample)
+        q = bus.queue("operator_commands", maxsize=1)
+        q.put(Sample(1.0, 1))
+        q.put(Sample(2.0, 2))
+        rows = {r["name"]: r for r in bus.top()}
+        assert rows["quiet"]["published"] == 0 and rows["quiet"]["age_s"] is None
+        assert rows["quiet"]["rate_hz"] == 0.0
+        assert rows["operator_commands"]["dropped"] == 1 and rows["operator_commands"]["published"] == 2
