@@ -251,7 +251,11 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
             p.landing_target_rate_hz,
             math.radians(profile.servo.initial_angle_deg),
         )
-    operator = make_operator(profile, bus, clock, control, recorder) if profile.operator.enabled else None
+    operator = (
+        make_operator(profile, bus, clock, control, recorder, link=link, perception=perception)
+        if profile.operator.enabled
+        else None
+    )
     return App(
         profile,
         bus,
@@ -268,10 +272,18 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
 
 
 def make_operator(
-    profile: Profile, bus: Bus, clock: LinkClock, control: ControlTask, recorder: RecorderTask
+    profile: Profile,
+    bus: Bus,
+    clock: LinkClock,
+    control: ControlTask,
+    recorder: RecorderTask,
+    *,
+    link: MavlinkConnection | None = None,
+    perception: PerceptionTask | None = None,
 ) -> OperatorServer:
-    """The operator link. PARAM_SETs of control values reach the running core at once; record
-    start/stop drive the recorder."""
+    """The operator link. PARAM_SETs of control values reach the running core at once, detector and
+    depth values the perception task between two frames; record start/stop drive the recorder.
+    Introspection providers: `top` here; more are one line each (`server.providers[name] = fn`)."""
     op = profile.operator
     signing = None
     if op.signing.key_file:
@@ -302,7 +314,13 @@ def make_operator(
         allowed_system_ids=tuple(op.allowed_system_ids),
         telemetry_rate_hz=op.telemetry_rate_hz,
     )
-    return OperatorServer(cfg, params, bus, clock.now_s, handlers={"record": record})
+    server = OperatorServer(cfg, params, bus, clock.now_s, handlers={"record": record})
+    server.providers["top"] = lambda: {
+        "topics": bus.top(),
+        "link": link.status() if link is not None else {},
+        "operator_link": server.status(),
+    }
+    return server
 
 
 def camera_model(profile: Profile) -> KannalaBrandtCamera:

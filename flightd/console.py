@@ -16,6 +16,9 @@ Commands (the same one-shot and at the interactive prompt):
     manual on [RATE] | manual off manual distance mode with a distance rate, m/s
     record start | record stop    recording on the daemon
     watch [SECONDS]               print flightd's telemetry (default 5 s; Ctrl-C stops)
+    top [--json]                  rate, age, published and dropped of every bus topic; link statistics
+    policies | targets            each policy's acceleration and weight / the tracked targets
+    introspect NAME [--json]      any introspection provider of the daemon by name
     help                          this list
 
 Exit codes: 0 success; 1 refused, failed, or nothing heard within --timeout; 2 usage error
@@ -63,6 +66,18 @@ from flightd.operator.params import (
     shortest_float32_decimal,
     to_float32,
 )
+from flightd.operator.tunnel import (
+    MAX_RESEND,
+    PAYLOAD_REPLY,
+    PAYLOAD_REQUEST,
+    TUNNEL_PAYLOAD_BYTES,
+    Reassembler,
+    TunnelError,
+    decode_body,
+    decode_chunk,
+    encode_get,
+    encode_resend,
+)
 
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 MAV_TYPE_GCS = 6
@@ -75,6 +90,7 @@ GCS_HEARTBEAT_PERIOD_S = 0.5  # "answer whoever sent last" links need to hear us
 RETRY_PERIOD_S = 0.5  # a request without an answer is sent again this often until --timeout
 PARAM_LIST_QUIET_S = 0.3  # a PARAM_REQUEST_LIST stream paused this long is re-asked for its gaps
 STATUSTEXT_KEEP = 32  # recent STATUSTEXTs kept for refusal reasons
+INTROSPECT_QUIET_S = 0.3  # a reply whose chunks paused this long is asked for its missing ones
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 Print = Callable[[str], None]
@@ -130,6 +146,9 @@ class OperatorClient:
         self.rx = 0  # messages handled; "received after I sent" is rx > the number at sending
         self._rx_event = asyncio.Event()
         self._beat: asyncio.Task[None] | None = None
+        self._request_id = 0
+        self._assembly: Reassembler | None = None  # the introspection reply being collected
+        self._assembly_error = ""
 
     # --- link -----------------------------------------------------------------------------------
 
@@ -200,6 +219,11 @@ class OperatorClient:
             self.statustexts.append((self.rx, _text(m.text)))
         elif t == "NAMED_VALUE_FLOAT":
             self.telemetry[_text(m.name)] = float(m.value)
+        elif t == "TUNNEL" and int(m.payload_type) == PAYLOAD_REPLY and self._assembly is not None:
+            try:
+                self._assembly.add(decode_chunk(bytes(m.payload[: int(m.payload_length)])))
+            except TunnelError as e:
+                self._assembly_error = str(e)
         self._rx_event.set()
 
     async def wait(
@@ -337,6 +361,56 @@ class OperatorClient:
                 return text
         return ""
 
+    async def introspect(self, name: str, timeout_s: float) -> tuple[dict[str, Any] | None, str]:
+        """(the provider's dict, "") or (None, why not): unknown provider, corrupt or no reply.
+
+        The whole request is repeated every RETRY_PERIOD_S until a first chunk arrives; after that,
+        whenever the chunks pause for INTROSPECT_QUIET_S, the missing ones are asked for again."""
+        sysid, comp = self._target()
+        self._request_id = (self._request_id + 1) & 0xFFFF
+        asm = self._assembly = Reassembler(self._request_id)
+        self._assembly_error = ""
+        get = encode_get(self._request_id, name)
+
+        def send(payload: bytes) -> None:
+            padded = list(payload) + [0] * (TUNNEL_PAYLOAD_BYTES - len(payload))
+            self._send(self.codec.mav.tunnel_encode(sysid, comp, PAYLOAD_REQUEST, len(payload), padded))
+
+        def done() -> bool:
+            return asm.complete or bool(self._assembly_error)
+
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        try:
+            while not done() and loop.time() < deadline:
+                missing = asm.missing()
+                if asm.count is None:
+                    send(get)
+                else:
+                    for i in range(0, len(missing), MAX_RESEND):
+                        send(encode_resend(asm.request_id, missing[i : i + MAX_RESEND]))
+                wait_s = RETRY_PERIOD_S if asm.count is None else INTROSPECT_QUIET_S
+                while not done() and loop.time() < deadline:
+                    before = len(asm.missing()), asm.count
+                    await self.wait(done, min(wait_s, max(deadline - loop.time(), 0.0)))
+                    if (len(asm.missing()), asm.count) == before:
+                        break  # quiet: ask again for what is missing
+        finally:
+            self._assembly = None
+        if self._assembly_error:
+            return None, f"corrupt reply from flightd: {self._assembly_error}"
+        if not asm.complete:
+            got = f"{asm.count - len(asm.missing())} of {asm.count} chunks" if asm.count else "nothing"
+            return None, f"no complete reply from flightd for {name!r} within {timeout_s:g} s ({got})"
+        try:
+            reply = decode_body(asm.body())
+        except TunnelError as e:
+            return None, f"corrupt reply from flightd: {e}"
+        if not reply.get("ok"):
+            return None, str(reply.get("error", "refused"))
+        data = reply.get("data")
+        return (data if isinstance(data, dict) else {"value": data}), ""
+
     def mode(self) -> str:
         modes = list(ControlMode)
         m = self.daemon_mode
@@ -391,6 +465,10 @@ COMMANDS = (
     "manual",
     "record",
     "watch",
+    "top",
+    "policies",
+    "targets",
+    "introspect",
     "help",
 )
 USAGE = {
@@ -403,6 +481,10 @@ USAGE = {
     "manual": "manual on [RATE_MPS] | manual off",
     "record": "record start | record stop",
     "watch": "watch [SECONDS]",
+    "top": "top [--json]",
+    "policies": "policies [--json]",
+    "targets": "targets [--json]",
+    "introspect": "introspect NAME [--json]",
     "help": "help",
 }
 
@@ -476,6 +558,14 @@ async def run_command(ctx: Context, words: list[str]) -> int:
         _arity(words, 0, 1)
         seconds = _number(words[1], "watch duration") if len(words) > 1 else 5.0
         return await _watch(ctx, seconds)
+    if name in ("top", "policies", "targets", "introspect"):
+        if name == "introspect":
+            _arity(words, 1, 1)
+            if not words[1] or len(words[1].encode()) > 60:
+                raise UsageError("introspect NAME: a provider name of 1 to 60 bytes")
+        else:
+            _arity(words, 0, 0)
+        return await _introspect(ctx, words[1] if name == "introspect" else name)
     cmd_id, params = _operator_command(words)
     if not await _daemon(ctx):
         return EXIT_FAILED
@@ -598,6 +688,46 @@ async def _param(ctx: Context, words: list[str]) -> int:
     return EXIT_OK if ok else EXIT_FAILED
 
 
+async def _introspect(ctx: Context, name: str) -> int:
+    if not await _daemon(ctx):
+        return EXIT_FAILED
+    data, error = await ctx.client.introspect(name, ctx.timeout_s)
+    if data is None:
+        if error.startswith("no provider"):
+            error = f"{name}: not available from this flightd ({error})"
+        _emit(ctx, {"provider": name, "ok": False, "error": error}, f"flightctl: {error}", ok=False)
+        return EXIT_FAILED
+    if ctx.json:
+        ctx.out(json.dumps(data))
+    elif name == "top":
+        ctx.out(top_text(data))
+    else:
+        ctx.out(json.dumps(data, indent=2, sort_keys=True))
+    return EXIT_OK
+
+
+def _cell(v: Any, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def top_text(data: dict[str, Any]) -> str:
+    """`top` as a table of topics (PX4 `uorb top` style) and the link counters below it."""
+    lines = [f"{'TOPIC':<22} {'RATE Hz':>9} {'AGE s':>8} {'#MSG':>9} {'#LOST':>7}"]
+    for row in data.get("topics", []):
+        lines.append(
+            f"{row.get('name', '?')!s:<22} {_cell(row.get('rate_hz'), '9.1f')} "
+            f"{_cell(row.get('age_s'), '8.3f')} {_cell(row.get('published'), '9d')} "
+            f"{_cell(row.get('dropped'), '7d')}"
+        )
+    for section in ("link", "operator_link"):
+        stats = data.get(section)
+        if isinstance(stats, dict) and stats:
+            lines.append("")
+            lines.append(f"{section}:")
+            lines.extend(f"  {k:<20} {v}" for k, v in stats.items() if not isinstance(v, dict | list))
+    return "\n".join(lines)
+
+
 async def _watch(ctx: Context, seconds: float) -> int:
     if not await _daemon(ctx):
         return EXIT_FAILED
@@ -625,6 +755,10 @@ def completions(param_names: list[str]) -> dict[str, Any]:
         "manual": {"on": None, "off": None},
         "record": {"start": None, "stop": None},
         "watch": None,
+        "top": None,
+        "policies": None,
+        "targets": None,
+        "introspect": {"top": None, "policies": None, "targets": None},
         "help": None,
         "quit": None,
     }

@@ -15,9 +15,14 @@ On the wire:
 - HEARTBEAT at 1 Hz, custom_mode = index of the control mode in msgs.ControlMode (IDLE 0,
   ENTERING 1, ACTIVE 2, HOLD 3, DONE 4); STATUSTEXT on every control-mode change.
 - NAMED_VALUE_FLOAT telemetry at `telemetry_rate_hz`: see TELEMETRY_NAMES.
+- TUNNEL introspection (flightd.operator.tunnel): a request names a provider, the reply is that
+  provider's JSON dict in chunks; an unknown provider or one that raises gets an error reply. The
+  last few replies are kept so a console can ask again for chunks it missed. Providers are plain
+  callables in `providers` (name -> () -> dict), registered by the wiring:
+  `server.providers["targets"] = tracking.status`.
 
 Signing: when a key is configured, every outgoing frame is signed and frames whose signature fails
-are dropped by the codec. Unsigned reads (heartbeats, parameter reads) are accepted so a parameter
+are dropped by the codec. Unsigned reads (heartbeats, parameter reads, introspection) are accepted so a parameter
 screen can show values, but PARAM_SET and COMMAND_LONG must be signed and come from a system id in
 `allowed_system_ids`; anything else is refused and counted (`status()["refused_unsigned"]`,
 `["refused_sysid"]`).
@@ -26,6 +31,7 @@ screen can show values, but PARAM_SET and COMMAND_LONG must be signed and come f
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import dataclasses
 import inspect
@@ -51,6 +57,17 @@ from flightd.operator.commands import (
     interpret,
 )
 from flightd.operator.params import ParamInfo, ParamTable, wire_value
+from flightd.operator.tunnel import (
+    OP_GET,
+    PAYLOAD_REPLY,
+    PAYLOAD_REQUEST,
+    TUNNEL_PAYLOAD_BYTES,
+    TunnelError,
+    chunk_body,
+    decode_request,
+    encode_body,
+)
+from flightd.record.mcap_log import to_jsonable
 
 log = get_logger("flightd.operator")
 
@@ -79,6 +96,8 @@ HEARTBEAT_PERIOD_S = 1.0  # MAVLink heartbeat convention: 1 Hz; GCSs drop a comp
 CONTROL_MODES = list(ControlMode)
 
 CommandHandler = Callable[[dict[str, Any]], object]  # gets the command's parameters by name
+Provider = Callable[[], Mapping[str, Any]]  # introspection: a JSON-able dict, computed on request
+REPLIES_KEPT = 8  # introspection replies kept for resends of missed chunks (one per console request)
 
 # NAMED_VALUE_FLOAT names (at most 10 characters) and what they carry.
 TELEMETRY_NAMES = {
@@ -122,8 +141,12 @@ class OperatorServer:
         now_s: Callable[[], float],
         *,
         handlers: Mapping[str, CommandHandler] | None = None,
+        providers: Mapping[str, Provider] | None = None,
     ) -> None:
         self.config = config
+        # Introspection providers by name (top, policies, targets ...); registering one is one line.
+        self.providers: dict[str, Provider] = dict(providers or {})
+        self._replies: collections.OrderedDict[tuple[int, int, int], list[bytes]] = collections.OrderedDict()
         self.params = params
         self.now_s = now_s
         # Commands run here rather than queued, by operator word ("record"); a handler returning an
@@ -152,6 +175,9 @@ class OperatorServer:
             "commands_refused": 0,
             "refused_unsigned": 0,
             "refused_sysid": 0,
+            "introspect_requests": 0,
+            "introspect_errors": 0,
+            "introspect_bad": 0,
         }
 
     # --- life cycle -----------------------------------------------------------------------------
@@ -291,6 +317,54 @@ class OperatorServer:
             self._command_long(m)
         elif t == "FILE_TRANSFER_PROTOCOL" and self._for_us(m):
             self._ftp_nak(m)
+        elif t == "TUNNEL" and int(m.payload_type) == PAYLOAD_REQUEST and self._for_us(m):
+            self._introspect(m)
+
+    def _introspect(self, m: MAVLinkMessage) -> None:
+        """Answer one TUNNEL request: the provider's reply in chunks, or the chunks asked for again."""
+        payload = bytes(m.payload[: min(int(m.payload_length), TUNNEL_PAYLOAD_BYTES)])
+        try:
+            req = decode_request(payload)
+        except TunnelError as e:
+            self.counts["introspect_bad"] += 1  # without a request id there is nobody to answer
+            log.warning("bad introspection request", error=str(e))
+            return
+        key = (m.get_srcSystem(), m.get_srcComponent(), req.request_id)
+        if req.op == OP_GET:
+            self.counts["introspect_requests"] += 1
+            chunks = chunk_body(req.request_id, self._reply_body(req.name))
+            self._replies[key] = chunks
+            self._replies.move_to_end(key)
+            while len(self._replies) > REPLIES_KEPT:
+                self._replies.popitem(last=False)
+            wanted: Any = range(len(chunks))
+        else:
+            kept = self._replies.get(key)
+            if kept is None:
+                return  # forgotten: the console repeats the whole request
+            chunks, wanted = kept, [i for i in req.indices if i < len(kept)]
+        for i in wanted:
+            c = chunks[i]
+            padded = list(c) + [0] * (TUNNEL_PAYLOAD_BYTES - len(c))
+            self._send(
+                self.codec.mav.tunnel_encode(
+                    m.get_srcSystem(), m.get_srcComponent(), PAYLOAD_REPLY, len(c), padded
+                )
+            )
+
+    def _reply_body(self, name: str) -> bytes:
+        provider = self.providers.get(name)
+        if provider is None:
+            self.counts["introspect_errors"] += 1
+            have = ", ".join(sorted(self.providers)) or "none"
+            return encode_body({"ok": False, "error": f"no provider {name!r} (available: {have})"})
+        try:
+            data = to_jsonable(dict(provider()))
+            return encode_body({"ok": True, "data": data})
+        except Exception as e:  # a broken provider is reported to the console; the link keeps serving
+            self.counts["introspect_errors"] += 1
+            log.warning("introspection provider failed", provider=name, error=str(e))
+            return encode_body({"ok": False, "error": f"{name} failed: {type(e).__name__}: {e}"[:2000]})
 
     def _ftp_nak(self, m: MAVLinkMessage) -> None:
         """Refuse every MAVFTP request at once. MAVProxy fetches parameters by FTP first and falls
