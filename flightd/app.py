@@ -297,6 +297,9 @@ def make_operator(
     def retune(key: str, value: Any) -> None:
         if key.startswith("control."):
             control.core.cfg = core_config(params.config)
+        elif key.startswith("perception.") and perception is not None:
+            p = params.config.perception
+            perception.retune(p.detector, p.depth)  # raises: ParamTable rolls the value back
 
     params.on_change(retune)
 
@@ -370,4 +373,5 @@ def make_perception(
         depth,
         p.depth,
         math.radians(profile.servo.initial_angle_deg),
+        p.detector,
     )

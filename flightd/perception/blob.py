@@ -53,17 +53,22 @@ class BlobConfig:
     """Every cv2.SimpleBlobDetector_Params field, thesis Table A.1 defaults, plus pre-processing options."""
 
     # --- thresholds (Table A.1 "Threshold min 50 max 200 stp 10") ---
-    threshold_min: float = param(50.0, "grey level", 0.0, 255.0, "lowest binarisation threshold (Table A.1)")
+    threshold_min: float = param(
+        50.0, "grey level", 0.0, 255.0, "lowest binarisation threshold (Table A.1)", tunable=True
+    )
     threshold_max: float = param(
         200.0,
         "grey level",
         0.0,
         256.0,
         "binarisation thresholds stop below this (exclusive, as in OpenCV; Table A.1: 200, OpenCV 220)",
+        tunable=True,
     )
-    threshold_step: float = param(10.0, "grey level", 0.5, 255.0, "spacing of the thresholds (Table A.1)")
+    threshold_step: float = param(
+        10.0, "grey level", 0.5, 255.0, "spacing of the thresholds (Table A.1)", tunable=True
+    )
     min_repeatability: int = param(
-        2, "", 1, 255, "a blob must appear at this many thresholds (Table A.1 = OpenCV default)"
+        2, "", 1, 255, "a blob must appear at this many thresholds (Table A.1 = OpenCV default)", tunable=True
     )
     min_dist_between_blobs_px: float = param(
         10.0,
@@ -71,30 +76,55 @@ class BlobConfig:
         0.0,
         10000.0,
         "blob centres closer than this (full-res px) are one blob (Table A.1 = OpenCV default)",
+        tunable=True,
     )
     # --- colour (Table A.1 is silent: OpenCV defaults, which select dark blobs) ---
-    filter_by_color: bool = param(True, doc="keep only blobs of blob_color (thesis silent: OpenCV default)")
+    filter_by_color: bool = param(
+        True, doc="keep only blobs of blob_color (thesis silent: OpenCV default)", tunable=True
+    )
     blob_color: int = param(
-        0, "grey level", 0, 255, "0 = dark blobs (holes), 255 = light blobs (thesis silent: OpenCV default)"
+        0,
+        "grey level",
+        0,
+        255,
+        "0 = dark blobs (holes), 255 = light blobs (thesis silent: OpenCV default)",
+        tunable=True,
     )
     # --- area (Table A.1 "min 12 max 500") ---
-    filter_by_area: bool = param(True, doc="filter by blob area (Table A.1)")
-    min_area_px2: float = param(12.0, "px^2", 0.0, 1e8, "smallest blob area, full-res px^2 (Table A.1)")
-    max_area_px2: float = param(500.0, "px^2", 0.0, 1e8, "largest blob area, inclusive (Table A.1)")
-    # --- circularity 4πA/P² (Table A.1 "min 0.70 max 1.00"; square 0.785, line 0) ---
-    filter_by_circularity: bool = param(True, doc="filter by 4πA/P² (Table A.1; OpenCV default is off)")
-    min_circularity: float = param(0.70, "", 0.0, 1.0, "lowest 4πA/P²; a square is 0.785 (Table A.1)")
-    max_circularity: float = param(1.00, "", 0.0, 1.0, "highest 4πA/P², inclusive (Table A.1)")
-    # --- convexity A / A_hull (Table A.1 "min 0.75 max 1.00") ---
-    filter_by_convexity: bool = param(True, doc="filter by area / convex-hull area (Table A.1)")
-    min_convexity: float = param(0.75, "", 0.0, 1.0, "lowest area / hull area (Table A.1)")
-    max_convexity: float = param(1.00, "", 0.0, 1.0, "highest area / hull area, inclusive (Table A.1)")
-    # --- inertia ratio (Table A.1 "min 0.40 max 1.00"; circle 1, line 0) ---
-    filter_by_inertia: bool = param(True, doc="filter by elongation (Table A.1)")
-    min_inertia_ratio: float = param(
-        0.40, "", 0.0, 1.0, "lowest minor/major inertia; an ellipse of axes b/a has (b/a)^2 (Table A.1)"
+    filter_by_area: bool = param(True, doc="filter by blob area (Table A.1)", tunable=True)
+    min_area_px2: float = param(
+        12.0, "px^2", 0.0, 1e8, "smallest blob area, full-res px^2 (Table A.1)", tunable=True
     )
-    max_inertia_ratio: float = param(1.00, "", 0.0, 1.0, "highest inertia ratio, inclusive (Table A.1)")
+    max_area_px2: float = param(
+        500.0, "px^2", 0.0, 1e8, "largest blob area, inclusive (Table A.1)", tunable=True
+    )
+    # --- circularity 4πA/P² (Table A.1 "min 0.70 max 1.00"; square 0.785, line 0) ---
+    filter_by_circularity: bool = param(
+        True, doc="filter by 4πA/P² (Table A.1; OpenCV default is off)", tunable=True
+    )
+    min_circularity: float = param(
+        0.70, "", 0.0, 1.0, "lowest 4πA/P²; a square is 0.785 (Table A.1)", tunable=True
+    )
+    max_circularity: float = param(1.00, "", 0.0, 1.0, "highest 4πA/P², inclusive (Table A.1)", tunable=True)
+    # --- convexity A / A_hull (Table A.1 "min 0.75 max 1.00") ---
+    filter_by_convexity: bool = param(True, doc="filter by area / convex-hull area (Table A.1)", tunable=True)
+    min_convexity: float = param(0.75, "", 0.0, 1.0, "lowest area / hull area (Table A.1)", tunable=True)
+    max_convexity: float = param(
+        1.00, "", 0.0, 1.0, "highest area / hull area, inclusive (Table A.1)", tunable=True
+    )
+    # --- inertia ratio (Table A.1 "min 0.40 max 1.00"; circle 1, line 0) ---
+    filter_by_inertia: bool = param(True, doc="filter by elongation (Table A.1)", tunable=True)
+    min_inertia_ratio: float = param(
+        0.40,
+        "",
+        0.0,
+        1.0,
+        "lowest minor/major inertia; an ellipse of axes b/a has (b/a)^2 (Table A.1)",
+        tunable=True,
+    )
+    max_inertia_ratio: float = param(
+        1.00, "", 0.0, 1.0, "highest inertia ratio, inclusive (Table A.1)", tunable=True
+    )
     # --- OpenCV >= 4.7 only; the thesis predates it ---
     collect_contours: bool = param(
         False, doc="OpenCV keeps each blob's contour; flightd never reads them (OpenCV default)"
@@ -107,6 +137,7 @@ class BlobConfig:
         1.0,
         "run on the image scaled by this factor for speed; limits and hits stay in full-res px; "
         "holes below ~4 px diameter after scaling are lost and more small texture blobs pass",
+        tunable=True,
     )
     roi_px: tuple[int, int, int, int] = param(
         (0, 0, 0, 0),
@@ -116,7 +147,12 @@ class BlobConfig:
         "search region (x, y, width, height) in full-res px, clipped to the image; width or height 0 = whole image",
     )
     blur_sigma_px: float = param(
-        0.0, "px", 0.0, 20.0, "Gaussian pre-blur sigma in full-res px against sensor noise; 0 = off (thesis)"
+        0.0,
+        "px",
+        0.0,
+        20.0,
+        "Gaussian pre-blur sigma in full-res px against sensor noise; 0 = off (thesis)",
+        tunable=True,
     )
 
     def validate(self) -> None:

@@ -93,8 +93,12 @@ class PlaneFitConfig:
     hypotheses: int = param(
         128, "", 8, 2048, "RANSAC 3-point hypotheses per frame (128 finds a plane among ~35 % inliers)"
     )
-    inlier_abs_m: float = param(0.01, "m", 0.0005, 0.5, "inlier distance floor (ToF noise at short range)")
-    inlier_rel: float = param(0.03, "", 0.0, 0.5, "inlier distance per metre of range (3 sigma of a 1 % ToF)")
+    inlier_abs_m: float = param(
+        0.01, "m", 0.0005, 0.5, "inlier distance floor (ToF noise at short range)", tunable=True
+    )
+    inlier_rel: float = param(
+        0.03, "", 0.0, 0.5, "inlier distance per metre of range (3 sigma of a 1 % ToF)", tunable=True
+    )
     score_points: int = param(
         512, "", 16, 100000, "RANSAC scores hypotheses on about this many evenly spread points (speed)"
     )
@@ -102,12 +106,21 @@ class PlaneFitConfig:
         2, "", 1, 10, "least-squares refits on all points, each reselecting inliers"
     )
     min_points: int = param(30, "", 3, 100000, "fewer valid points than this: no plane")
-    min_inlier_ratio: float = param(0.5, "", 0.0, 1.0, "fewer inliers than this fraction: no plane")
-    max_incidence_deg: float = param(
-        80.0, "deg", 1.0, 89.9, "rays meeting the wall farther than this from its normal get no depth"
+    min_inlier_ratio: float = param(
+        0.5, "", 0.0, 1.0, "fewer inliers than this fraction: no plane", tunable=True
     )
-    min_depth_m: float = param(0.1, "m", 0.0, 100.0, "nearest usable depth (ToF minimum range)")
-    max_depth_m: float = param(10.0, "m", 0.1, 100.0, "farthest usable depth (ToF maximum range)")
+    max_incidence_deg: float = param(
+        80.0,
+        "deg",
+        1.0,
+        89.9,
+        "rays meeting the wall farther than this from its normal get no depth",
+        tunable=True,
+    )
+    min_depth_m: float = param(0.1, "m", 0.0, 100.0, "nearest usable depth (ToF minimum range)", tunable=True)
+    max_depth_m: float = param(
+        10.0, "m", 0.1, 100.0, "farthest usable depth (ToF maximum range)", tunable=True
+    )
     seed: int = param(0, "", 0, 2**31 - 1, "RANSAC sampling seed (fixed: replays are identical)")
 
     def validate(self) -> None:
@@ -127,24 +140,48 @@ class FusionConfig:
     points_per_px: float = param(
         4.0, "", 0.5, 64.0, "auto stride aims at this many ToF points per output pixel (noise averaging)"
     )
-    min_depth_m: float = param(0.1, "m", 0.0, 100.0, "points nearer than this are dropped (ToF min range)")
-    max_depth_m: float = param(10.0, "m", 0.1, 100.0, "points farther than this are dropped (ToF max range)")
-    surface_tol_rel: float = param(
-        0.05, "", 0.0, 1.0, "points this fraction of Z behind a pixel's nearest point are hidden surface"
+    min_depth_m: float = param(
+        0.1, "m", 0.0, 100.0, "points nearer than this are dropped (ToF min range)", tunable=True
     )
-    surface_tol_abs_m: float = param(0.02, "m", 0.0, 1.0, "... plus this much (noise floor)")
+    max_depth_m: float = param(
+        10.0, "m", 0.1, 100.0, "points farther than this are dropped (ToF max range)", tunable=True
+    )
+    surface_tol_rel: float = param(
+        0.05,
+        "",
+        0.0,
+        1.0,
+        "points this fraction of Z behind a pixel's nearest point are hidden surface",
+        tunable=True,
+    )
+    surface_tol_abs_m: float = param(0.02, "m", 0.0, 1.0, "... plus this much (noise floor)", tunable=True)
     smooth_sigma_px: float = param(
-        1.5, "px", 0.3, 10.0, "Gaussian smoothing / gap-filling sigma in output pixels (noise averaging)"
+        1.5,
+        "px",
+        0.3,
+        10.0,
+        "Gaussian smoothing / gap-filling sigma in output pixels (noise averaging)",
+        tunable=True,
     )
     outlier_rel: float = param(
-        0.04, "", 0.001, 1.0, "pixels farther than this fraction of Z from the smoothed image are masked"
+        0.04,
+        "",
+        0.001,
+        1.0,
+        "pixels farther than this fraction of Z from the smoothed image are masked",
+        tunable=True,
     )
-    outlier_abs_m: float = param(0.02, "m", 0.0, 1.0, "... or farther than this (noise floor)")
+    outlier_abs_m: float = param(0.02, "m", 0.0, 1.0, "... or farther than this (noise floor)", tunable=True)
     max_hole_px: float = param(
-        100.0, "px", 0.0, 2000.0, "full-res RGB pixels farther than this from ToF data stay NaN"
+        100.0, "px", 0.0, 2000.0, "full-res RGB pixels farther than this from ToF data stay NaN", tunable=True
     )
     max_extrapolation_px: float = param(
-        12.0, "px", 0.0, 2000.0, "... and, outside the ToF's footprint, farther than this (no extrapolation)"
+        12.0,
+        "px",
+        0.0,
+        2000.0,
+        "... and, outside the ToF's footprint, farther than this (no extrapolation)",
+        tunable=True,
     )
     fill: str = param(
         "pyramid",
@@ -152,7 +189,12 @@ class FusionConfig:
         choices=("pyramid", "inpaint"),
     )
     min_coverage: float = param(
-        0.1, "", 0.0, 1.0, "results with depth on less than this fraction of the image are invalid"
+        0.1,
+        "",
+        0.0,
+        1.0,
+        "results with depth on less than this fraction of the image are invalid",
+        tunable=True,
     )
 
     def validate(self) -> None:

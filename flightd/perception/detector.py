@@ -30,7 +30,7 @@ import collections
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
 
@@ -38,7 +38,7 @@ from flightd.log import get_logger
 from flightd.msgs import Detection2D, Detections
 from flightd.perception.blob import BlobConfig, BlobDetector
 from flightd.perception.yolo import YoloConfig, YoloDetector
-from flightd.schema import param, section
+from flightd.schema import ConfigError, param, section
 
 log = get_logger("flightd.perception.detector")
 
@@ -97,8 +97,11 @@ class MeteredDetector:
         self.frames += 1
         t0 = self._timer()
         items: tuple[Detection2D, ...] = ()
+        # One read of the core per frame: a retune swaps in a new immutable core between frames
+        # (swap_core), so a frame never sees half of the old settings and half of the new.
+        core = self.core
         try:
-            items = self.core.find(image)
+            items = core.find(image)
         except ValueError as e:
             self.bad_frames += 1
             self.last_error = f"bad image: {e}"
@@ -119,6 +122,19 @@ class MeteredDetector:
         self._latency_s.append(latency_s)
         self._latency_max_s = max(self._latency_max_s, latency_s)
         return Detections(t_s=t_s, frame_id=frame_id, detector=self.name, items=items, latency_s=latency_s)
+
+    def retuned_core(self, config: DetectorConfig) -> DetectorCore:
+        """A new core for `config`, sharing what cannot change live (the onnxruntime session);
+        raises ConfigError for settings that cannot apply (the caller keeps the old core)."""
+        if config.type != self.name:
+            raise ConfigError(f"detector type {config.type!r} cannot change while running ({self.name})")
+        if config.type == "onnx":
+            return cast(YoloDetector, self.core).with_runtime(config.onnx)
+        return DETECTOR_TYPES[config.type](config)
+
+    def swap_core(self, core: DetectorCore) -> None:
+        """Hand a new core to the detector thread: its next frame uses it (an atomic reference swap)."""
+        self.core = core
 
     def status(self) -> dict[str, Any]:
         lat = np.asarray(self._latency_s, dtype=np.float64)

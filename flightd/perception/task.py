@@ -20,7 +20,7 @@ from flightd.bus import Bus
 from flightd.log import get_logger
 from flightd.msgs import CameraFrame, Detections, Detections3D, ServoState, ToFFrame, WallPlane
 from flightd.perception.depth import DepthConfig, DepthFusion, DepthLookup, NormalEstimation, PlaneDepth
-from flightd.perception.detector import MeteredDetector
+from flightd.perception.detector import DetectorConfig, MeteredDetector
 
 log = get_logger("flightd.perception")
 
@@ -36,9 +36,13 @@ class PerceptionTask:
         depth: DepthFusion | NormalEstimation,
         depth_config: DepthConfig,
         default_arm_angle_rad: float = 0.0,
+        detector_config: DetectorConfig | None = None,
     ) -> None:
         self.detector = detector
         self.depth = depth
+        # What the running objects were built from; retune() compares against these.
+        self._detector_config = detector_config or DetectorConfig()
+        self._depth_config = depth_config
         self.lookup = DepthLookup(depth_config.lookup)
         self.camera = bus.topic("camera", CameraFrame)
         self.tof = bus.topic("tof", ToFFrame)
@@ -127,9 +131,32 @@ class PerceptionTask:
             self.t_plane.publish(result.plane)
 
     def _depth_of(self, tof: ToFFrame, angle: float) -> Any:
-        if isinstance(self.depth, DepthFusion):
-            return self.depth.fuse(tof, angle)
-        return self.depth.estimate(tof, angle)
+        depth = self.depth  # one read per frame: retune() swaps whole objects between frames
+        if isinstance(depth, DepthFusion):
+            return depth.fuse(tof, angle)
+        return depth.estimate(tof, angle)
+
+    def retune(self, detector: DetectorConfig, depth: DepthConfig) -> None:
+        """Live tuning (operator PARAM_SET): new detector and depth objects are built here first, and
+        only when both could be built are they handed over, each as one reference swap that the
+        worker thread picks up before its next frame; a frame in flight finishes on the old ones.
+        Raises (ConfigError / ValueError) with nothing changed when a setting cannot apply."""
+        new_core = None
+        if detector != self._detector_config:
+            new_core = self.detector.retuned_core(detector)
+        new_depth: DepthFusion | NormalEstimation | None = None
+        if depth.fusion != self._depth_config.fusion or depth.plane != self._depth_config.plane:
+            old = self.depth
+            if isinstance(old, DepthFusion):
+                new_depth = DepthFusion(depth.fusion, old.camera_full, old.extrinsics)
+            else:
+                new_depth = NormalEstimation(depth.plane, old.camera, old.extrinsics)
+        if new_core is not None:
+            self.detector.swap_core(new_core)
+        if new_depth is not None:
+            self.depth = new_depth
+        self._detector_config, self._depth_config = detector, depth
+        log.info("perception retuned", detector=new_core is not None, depth=new_depth is not None)
 
     def status(self) -> dict[str, Any]:
         last = self.t_det3.latest()

@@ -29,6 +29,7 @@ image and RuntimeError if the model's output changes shape at run time.
 from __future__ import annotations
 
 import ast
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -61,6 +62,12 @@ _OPT_LEVELS = {
     "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
 }
 _INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
+
+
+# Settings read per frame by find(), so they can change between frames without a new session.
+RUNTIME_FIELDS = frozenset(
+    ("conf_threshold", "iou_threshold", "class_agnostic_nms", "max_candidates", "max_detections")
+)
 
 
 class ModelError(ConfigError):
@@ -121,6 +128,7 @@ class YoloConfig:
         0.0,
         1.0,
         "keep candidates whose best class score exceeds this (ultralytics predict default)",
+        tunable=True,
     )
     iou_threshold: float = param(
         0.7,
@@ -128,6 +136,7 @@ class YoloConfig:
         0.0,
         1.0,
         "NMS drops a box overlapping a better one by more than this IoU (ultralytics default)",
+        tunable=True,
     )
     class_agnostic_nms: bool = param(False, doc="NMS across classes (True) or within each class (False)")
     max_candidates: int = param(
@@ -643,6 +652,21 @@ class YoloDetector:
             num_classes=num_classes,
             names=self.info.names if num_classes <= 16 else "(see status)",
         )
+
+    def with_runtime(self, config: YoloConfig) -> YoloDetector:
+        """A detector sharing this one's session with new post-processing settings (live tuning);
+        ConfigError when `config` differs in anything that needs a new session."""
+        config.validate()
+        changed = [
+            f.name
+            for f in dataclasses.fields(config)
+            if f.name not in RUNTIME_FIELDS and getattr(config, f.name) != getattr(self.config, f.name)
+        ]
+        if changed:
+            raise ConfigError(f"onnx.{changed[0]} cannot change while running (needs a restart)")
+        twin = copy.copy(self)  # the session is shared: session.run is thread-safe
+        twin.config = config
+        return twin
 
     def _run(self, letterboxed_bgr: NDArray[np.uint8]) -> NDArray[Any]:
         x = input_tensor(letterboxed_bgr, self._input_dtype)

@@ -99,7 +99,9 @@ def to_jsonable(v: Any) -> Any:
 
 
 def _schema_of(obj: Any) -> dict[str, Any]:
-    props: dict[str, Any] = {f.name: {} for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj) else {}
+    props: dict[str, Any] = (
+        {f.name: {} for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj) else {}
+    )
     return {"type": "object", "title": type(obj).__name__, "properties": props}
 
 

@@ -92,7 +92,8 @@ def test_resend_requests_round_trip(rid, indices):
 
 @given(
     st.dictionaries(
-        st.text(max_size=8), st.integers() | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=8)
+        st.text(max_size=8),
+        st.integers() | st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=8),
     )
 )
 def test_bodies_round_trip(obj):
