@@ -3,14 +3,21 @@ file writes run in a single worker thread so publishers never wait on the disk.
 
 Subscribes: every topic named in the profile (default: all perception, control and link topics).
 Values a topic replaced before the recorder read them are counted as dropped on that topic.
+
+The readers hand each message to the writer thread's FIFO and go straight back to their topic, so
+a slow camera frame (JPEG + lossless replay copy) never makes the 200 Hz odometry reader miss
+samples, and the file keeps the order in which messages arrived. The FIFO is bounded
+(MAX_PENDING messages, of which at most MAX_PENDING_FRAMES camera / ToF frames); what does not fit
+is dropped and counted (`status()["write_dropped"]`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +27,10 @@ from flightd.record.mcap_log import McapRecorder
 from flightd.record.tlog import TlogWriter
 
 log = get_logger("flightd.record")
+
+MAX_PENDING = 4096  # messages waiting for the writer thread: ~20 s of 200 Hz odometry
+MAX_PENDING_FRAMES = 8  # camera / ToF frames among them (a raw 1440x1080 frame is 4.7 MB)
+FRAME_TYPES = ("CameraFrame", "ToFFrame")
 
 DEFAULT_TOPICS = (
     "odometry",
@@ -54,6 +65,11 @@ class RecorderTask:
         self.tlog: TlogWriter | None = None
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="recorder")
         self._tasks: list[asyncio.Task[None]] = []
+        self._lock = threading.Lock()  # the pending counters change on the loop and in the writer
+        self._pending = 0
+        self._pending_frames = 0
+        self.write_dropped = 0
+        self.write_errors = 0
 
     @property
     def recording(self) -> bool:
@@ -82,13 +98,32 @@ class RecorderTask:
             self.tlog.write(frame)
 
     async def _follow(self, name: str, sub: Any) -> None:
-        loop = asyncio.get_running_loop()
         while self.mcap is not None:
             msg = await sub.next()
             rec = self.mcap
             if rec is None:
                 return
-            await loop.run_in_executor(self._pool, rec.record, f"/{name}", msg)
+            self._submit(rec, f"/{name}", msg)
+
+    def _submit(self, rec: McapRecorder, topic: str, msg: Any) -> None:
+        frame = type(msg).__name__ in FRAME_TYPES
+        with self._lock:
+            if self._pending >= MAX_PENDING or (frame and self._pending_frames >= MAX_PENDING_FRAMES):
+                self.write_dropped += 1
+                return
+            self._pending += 1
+            self._pending_frames += frame
+        fut = self._pool.submit(rec.record, topic, msg)  # one thread: FIFO, arrival order kept
+        fut.add_done_callback(lambda f: self._written(f, frame))
+
+    def _written(self, fut: Future[None], frame: bool) -> None:
+        with self._lock:
+            self._pending -= 1
+            self._pending_frames -= frame
+        if not fut.cancelled() and fut.exception() is not None:
+            self.write_errors += 1  # e.g. disk full: counted and logged, the flight goes on
+            if self.write_errors in (1, 10, 100, 1000):
+                log.error("recording write failed", error=str(fut.exception()), count=self.write_errors)
 
     async def stop(self) -> None:
         for t in self._tasks:
@@ -110,4 +145,7 @@ class RecorderTask:
             "recording": self.recording,
             "file": str(self.mcap.path) if self.mcap else None,
             "messages": self.mcap.messages if self.mcap else 0,
+            "pending": self._pending,
+            "write_dropped": self.write_dropped,
+            "write_errors": self.write_errors,
         }

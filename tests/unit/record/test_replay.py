@@ -187,3 +187,32 @@ def test_replay_source_plays_an_mcap_recording_through_the_bus(flight):
     src = ReplaySource(bus, flight, now_s=lambda: 0.0, speed=0)
     asyncio.run(src.run())
     assert src.rgb.received == 30 and src.tof.received == 30 and src.rgb.ended
+
+
+async def test_a_slow_frame_write_does_not_make_the_recorder_miss_odometry(tmp_path, monkeypatch):
+    """Replay needs every odometry sample: the readers queue to the writer thread and never wait on
+    a frame's encoding (which takes tens of ms at full resolution)."""
+    import time as _time
+
+    real = McapRecorder.record
+
+    def slow(self, topic, msg):
+        if topic == "/camera":
+            _time.sleep(0.05)
+        real(self, topic, msg)
+
+    monkeypatch.setattr(McapRecorder, "record", slow)
+    bus = Bus()
+    rec = RecorderTask(bus, tmp_path, ("odometry", "camera"), replay_inputs=True)
+    odo, cam = bus.topic("odometry", Odometry), bus.topic("camera", CameraFrame)
+    path = rec.start()
+    for i in range(200):  # 1 s at 200 Hz with a camera frame every 10th sample
+        odo.publish(Odometry(i / 200, (0.0,) * 3, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0), (0.0,) * 3))
+        if i % 10 == 0:
+            cam.publish(CameraFrame(i / 200, i, np.zeros((8, 8, 3), np.uint8)))
+        await asyncio.sleep(0.005)
+    await rec.stop()
+    kinds = [k for k, _ in read_inputs(path, (CAMERA, ODOMETRY))]
+    assert kinds.count(ODOMETRY) == 200
+    assert kinds.count(CAMERA) == 20 - rec.write_dropped
+    assert odo.stats.dropped == 0
