@@ -323,6 +323,8 @@ def make_operator(
         "link": link.status() if link is not None else {},
         "operator_link": server.status(),
     }
+    if perception is not None:
+        server.providers["perception"] = perception.status
     return server
 
 

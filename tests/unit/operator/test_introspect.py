@@ -181,3 +181,25 @@ def test_introspect_usage_errors(capsys: pytest.CaptureFixture[str]) -> None:
     assert console.main(["--connect", "udpout:127.0.0.1:9", "introspect"]) == console.EXIT_USAGE
     assert "usage: introspect NAME" in capsys.readouterr().err
     assert console.main(["--connect", "udpout:127.0.0.1:9", "top", "extra"]) == console.EXIT_USAGE
+
+
+async def test_interactive_console_top_and_a_missing_provider(
+    free_udp_port: Callable[[], int], tmp_path: Any
+) -> None:
+    from prompt_toolkit.application import create_app_session
+    from prompt_toolkit.input import create_pipe_input
+    from prompt_toolkit.output import DummyOutput
+
+    port = free_udp_port()
+    out: list[str] = []
+    err: list[str] = []
+    async with daemon(port), client(port) as c:
+        ctx = console.Context(c, 3.0, out.append, err.append)
+        with create_pipe_input() as pipe, create_app_session(input=pipe, output=DummyOutput()):
+            for line in ("top", "policies", "introspect", "quit"):
+                pipe.send_text(line + "\r")
+            rc = await console.interactive(ctx, tmp_path / "history")
+    assert rc == console.EXIT_OK
+    assert any("TOPIC" in o and "control_state" in o for o in out)
+    assert any("policies: not available" in e for e in err)
+    assert any("usage: introspect NAME" in e for e in err)

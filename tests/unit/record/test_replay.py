@@ -155,27 +155,7 @@ def test_a_file_that_is_no_recording_is_a_clear_error(tmp_path, capsys):
 
 def test_the_cli_prints_a_json_summary(flight, capsys, tmp_path):
     prof = tmp_path / "p.yaml"
-    prof.write_text(
-        json.dumps(
-            {
-                "camera": {
-                    "width_px": 320,
-                    "height_px": 240,
-                    "fx": 300.0,
-                    "fy": 300.0,
-                    "cx": 159.5,
-                    "cy": 119.5,
-                    "k": [0, 0, 0, 0],
-                },
-                "perception": {
-                    "enabled": True,
-                    "detector": {"blob": {"min_area_px2": 20, "max_area_px2": 400}},
-                    "depth": {"method": "plane"},
-                    "tracking": {"init_min_points": 3, "new_track_min_hits": 3},
-                },
-            }
-        )
-    )
+    prof.write_text(json.dumps(_profile_dict()))
     assert flightd_main(["replay", str(flight), "--profile", str(prof), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["sha256"] == replay_file(scene.profile(), flight).sha256
@@ -216,3 +196,40 @@ async def test_a_slow_frame_write_does_not_make_the_recorder_miss_odometry(tmp_p
     assert kinds.count(ODOMETRY) == 200
     assert kinds.count(CAMERA) == 20 - rec.write_dropped
     assert odo.stats.dropped == 0
+
+
+def test_outputs_to_mcap_hold_every_output_message(flight, tmp_path):
+    out = tmp_path / "out.mcap"
+    summary = replay_file(scene.profile(), flight, str(out))
+    topics = [t for t, _, _ in read_messages(out)]
+    assert topics.count("/detections") == topics.count("/detections_3d") == summary.inputs[CAMERA]
+    assert topics.count("/target_estimate") == summary.estimates == 600
+
+
+def test_the_text_summary_names_frames_detections_estimates_and_digest(flight, capsys, tmp_path):
+    prof = tmp_path / "p.yaml"
+    prof.write_text(json.dumps(_profile_dict()))
+    assert flightd_main(["replay", str(flight), "--profile", str(prof)]) == 0
+    out = capsys.readouterr().out
+    for word in ("frames", "detections", "estimates", "sha256"):
+        assert word in out
+
+
+def _profile_dict():
+    return {
+        "camera": {
+            "width_px": 320,
+            "height_px": 240,
+            "fx": 300.0,
+            "fy": 300.0,
+            "cx": 159.5,
+            "cy": 119.5,
+            "k": [0, 0, 0, 0],
+        },
+        "perception": {
+            "enabled": True,
+            "detector": {"blob": {"min_area_px2": 20, "max_area_px2": 400}},
+            "depth": {"method": "plane"},
+            "tracking": {"init_min_points": 3, "new_track_min_hits": 3},
+        },
+    }
