@@ -323,6 +323,7 @@ def make_operator(
         "link": link.status() if link is not None else {},
         "operator_link": server.status(),
     }
+    server.providers["recorder"] = recorder.status
     if perception is not None:
         server.providers["perception"] = perception.status
     return server

@@ -203,3 +203,19 @@ async def test_interactive_console_top_and_a_missing_provider(
     assert any("TOPIC" in o and "control_state" in o for o in out)
     assert any("policies: not available" in e for e in err)
     assert any("usage: introspect NAME" in e for e in err)
+
+
+def test_the_daemon_wiring_registers_top_recorder_and_perception() -> None:
+    from flightd.app import build
+    from tests.unit.perception.test_live_tuning import app_profile
+
+    app = build(app_profile())
+    assert app.operator is not None
+    providers = app.operator.providers
+    assert {"top", "recorder", "perception"} <= set(providers)
+    top = providers["top"]()
+    names = {row["name"] for row in top["topics"]}
+    assert {"odometry", "camera", "detections"} <= names  # topics the build created
+    assert "rx_messages" in top["link"] and "rx_bad_crc" in top["link"] and "reconnects" in top["link"]
+    assert top["operator_link"]["params"] == len(app.operator.params)
+    assert providers["recorder"]()["recording"] is False
