@@ -233,3 +233,41 @@ def _profile_dict():
             "tracking": {"init_min_points": 3, "new_track_min_hits": 3},
         },
     }
+
+
+def test_the_cli_compares_tracker_variants_by_profile(flight, capsys, tmp_path):
+    digests = {}
+    for update in ("kde_average", "kalman", "kalman"):
+        d = _profile_dict()
+        d["perception"]["tracking"]["update"] = update
+        prof = tmp_path / f"{update}.yaml"
+        prof.write_text(json.dumps(d))
+        assert flightd_main(["replay", str(flight), "--profile", str(prof), "--json"]) == 0
+        digests.setdefault(update, set()).add(json.loads(capsys.readouterr().out)["sha256"])
+    assert len(digests["kalman"]) == 1  # same profile, same digest
+    assert digests["kalman"] != digests["kde_average"]
+    # --set gives the same variant as the file
+    base = tmp_path / "base.yaml"
+    base.write_text(json.dumps(_profile_dict()))
+    args = [
+        "replay",
+        str(flight),
+        "--profile",
+        str(base),
+        "--set",
+        "perception.tracking.update=kalman",
+        "--json",
+    ]
+    assert flightd_main(args) == 0
+    assert {json.loads(capsys.readouterr().out)["sha256"]} == digests["kalman"]
+
+
+def test_a_bad_profile_is_a_clear_error(flight, capsys, tmp_path):
+    prof = tmp_path / "bad.yaml"
+    prof.write_text(json.dumps({"perception": {"tracking": {"update": "magic"}}}))
+    assert flightd_main(["replay", str(flight), "--profile", str(prof)]) == 2
+    err = capsys.readouterr().err
+    assert "perception.tracking.update" in err and "Traceback" not in err
+    prof.write_text(json.dumps({"perception": {"enabled": False}}))
+    assert flightd_main(["replay", str(flight), "--profile", str(prof)]) == 2
+    assert "perception.enabled" in capsys.readouterr().err
