@@ -271,3 +271,12 @@ def test_a_bad_profile_is_a_clear_error(flight, capsys, tmp_path):
     prof.write_text(json.dumps({"perception": {"enabled": False}}))
     assert flightd_main(["replay", str(flight), "--profile", str(prof)]) == 2
     assert "perception.enabled" in capsys.readouterr().err
+
+
+def test_a_recording_cut_short_by_a_crash_replays_what_was_complete(flight, tmp_path):
+    data = flight.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])  # what a kill -9 mid-chunk leaves
+    full, half = replay_file(scene.profile(), flight), replay_file(scene.profile(), cut)
+    assert 0 < half.inputs[CAMERA] < full.inputs[CAMERA]
+    assert replay_file(scene.profile(), cut).sha256 == half.sha256
