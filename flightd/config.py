@@ -150,7 +150,9 @@ class SensorsSection:
     tof: str = param("none", doc="ToF backend", choices=("none", "sim", "replay"))
     sim_host: str = param("127.0.0.1", doc="flightd sim sensor stream host")
     sim_port: int = param(14600, "", 1, 65535, "flightd sim sensor stream TCP port")
-    replay_dir: str = param("", doc="replay: directory with frames.jsonl")
+    replay_dir: str = param(
+        "", doc="replay: directory with frames.jsonl, or a recording (.mcap) made with record.replay_inputs"
+    )
     stall_timeout_s: float = param(0.5, "s", 0.05, 30.0, "a source silent this long is reported stalled")
 
 
