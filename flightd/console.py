@@ -16,7 +16,8 @@ Commands (the same one-shot and at the interactive prompt):
     manual on [RATE] | manual off manual distance mode with a distance rate, m/s
     record start | record stop    recording on the daemon
     watch [SECONDS]               print flightd's telemetry (default 5 s; Ctrl-C stops)
-    top [--json]                  rate, age, published and dropped of every bus topic; link statistics
+    top [SECONDS] [--json]        rate, age, published and dropped of every bus topic; link statistics
+                                  (with SECONDS: a fresh table every second for that long)
     policies | targets            each policy's acceleration and weight / the tracked targets
     introspect NAME [--json]      any introspection provider of the daemon by name
     help                          this list
@@ -91,6 +92,7 @@ RETRY_PERIOD_S = 0.5  # a request without an answer is sent again this often unt
 PARAM_LIST_QUIET_S = 0.3  # a PARAM_REQUEST_LIST stream paused this long is re-asked for its gaps
 STATUSTEXT_KEEP = 32  # recent STATUSTEXTs kept for refusal reasons
 INTROSPECT_QUIET_S = 0.3  # a reply whose chunks paused this long is asked for its missing ones
+TOP_REFRESH_S = 1.0  # `top SECONDS` redraws this often
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 Print = Callable[[str], None]
@@ -481,7 +483,7 @@ USAGE = {
     "manual": "manual on [RATE_MPS] | manual off",
     "record": "record start | record stop",
     "watch": "watch [SECONDS]",
-    "top": "top [--json]",
+    "top": "top [SECONDS] [--json]",
     "policies": "policies [--json]",
     "targets": "targets [--json]",
     "introspect": "introspect NAME [--json]",
@@ -558,7 +560,11 @@ async def run_command(ctx: Context, words: list[str]) -> int:
         _arity(words, 0, 1)
         seconds = _number(words[1], "watch duration") if len(words) > 1 else 5.0
         return await _watch(ctx, seconds)
-    if name in ("top", "policies", "targets", "introspect"):
+    if name == "top":
+        _arity(words, 0, 1)
+        seconds = _number(words[1], "top duration") if len(words) > 1 else 0.0
+        return await _top(ctx, seconds)
+    if name in ("policies", "targets", "introspect"):
         if name == "introspect":
             _arity(words, 1, 1)
             if not words[1] or len(words[1].encode()) > 60:
@@ -704,6 +710,19 @@ async def _introspect(ctx: Context, name: str) -> int:
     else:
         ctx.out(json.dumps(data, indent=2, sort_keys=True))
     return EXIT_OK
+
+
+async def _top(ctx: Context, seconds: float) -> int:
+    """One table, or with SECONDS a fresh one every TOP_REFRESH_S for that long."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + seconds
+    while True:
+        rc = await _introspect(ctx, "top")
+        if rc != EXIT_OK or loop.time() + TOP_REFRESH_S > end:
+            return rc
+        await asyncio.sleep(TOP_REFRESH_S)
+        if not ctx.json:
+            ctx.out("")
 
 
 def _cell(v: Any, fmt: str) -> str:

@@ -219,3 +219,13 @@ def test_the_daemon_wiring_registers_top_recorder_and_perception() -> None:
     assert "rx_messages" in top["link"] and "rx_bad_crc" in top["link"] and "reconnects" in top["link"]
     assert top["operator_link"]["params"] == len(app.operator.params)
     assert providers["recorder"]()["recording"] is False
+
+
+async def test_top_with_seconds_redraws(
+    free_udp_port: Callable[[], int], capsys: pytest.CaptureFixture[str]
+) -> None:
+    port = free_udp_port()
+    async with daemon(port):
+        assert await flightctl(port, "top", "2.5") == console.EXIT_OK
+        assert capsys.readouterr().out.count("#LOST") == 3
+    assert await asyncio.to_thread(console.main, ["--connect", "udpout:127.0.0.1:9", "top", "x"]) == 2
