@@ -3,9 +3,11 @@
     record = uint32 little-endian header length | header (UTF-8 JSON) | array (numpy .npy format)
 
 The header carries what the bus message carries besides the array (`t_s`, `frame_id`,
-`arm_angle_rad`). The .npy bytes keep dtype, shape and every value (NaN included) exactly; the
-MCAP writer's zstd chunk compression makes them small. JPEG and the subsampled Foxglove cloud are
-for viewing; replay reads only these.
+`arm_angle_rad`). The .npy bytes keep dtype, shape and every value (NaN included) exactly. With
+`zstd_level` they are zstd-compressed here (header `"compression": "zstd"`), so the recorder can
+compress frames in parallel threads rather than in the MCAP writer's single chunk compressor (a
+1440x1080 frame takes ~30 ms to compress on a 2-vCPU machine). JPEG and the subsampled Foxglove
+cloud are for viewing; replay reads only these.
 """
 
 from __future__ import annotations
@@ -16,21 +18,27 @@ import struct
 from typing import Any
 
 import numpy as np
+import zstandard
 
 ENCODING = "flightd.frame.v1"  # MCAP channel message_encoding of these records
 _LEN = struct.Struct("<I")
 MAX_HEADER_BYTES = 64 * 1024  # a longer header is a corrupt record, not a frame
+MAX_FRAME_BYTES = 512 * 1024 * 1024  # an array inflating beyond this is a corrupt record
 
 
 class FrameCodecError(ValueError):
     """A record that is not a frame written by `encode_frame`."""
 
 
-def encode_frame(header: dict[str, Any], array: Any) -> bytes:
-    h = json.dumps(header, sort_keys=True, allow_nan=False).encode()
+def encode_frame(header: dict[str, Any], array: Any, *, zstd_level: int | None = None) -> bytes:
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
-    return _LEN.pack(len(h)) + h + buf.getvalue()
+    body = buf.getvalue()
+    if zstd_level is not None:
+        header = {**header, "compression": "zstd"}
+        body = zstandard.ZstdCompressor(level=zstd_level).compress(body)  # releases the GIL
+    h = json.dumps(header, sort_keys=True, allow_nan=False).encode()
+    return _LEN.pack(len(h)) + h + body
 
 
 def decode_frame(data: bytes) -> tuple[dict[str, Any], np.ndarray]:
@@ -41,9 +49,16 @@ def decode_frame(data: bytes) -> tuple[dict[str, Any], np.ndarray]:
         raise FrameCodecError(f"frame header length {n} does not fit a {len(data)}-byte record")
     try:
         header = json.loads(data[_LEN.size : _LEN.size + n])
-        array = np.load(io.BytesIO(data[_LEN.size + n :]), allow_pickle=False)
-    except (ValueError, EOFError, OSError) as e:
+        if not isinstance(header, dict):
+            raise FrameCodecError("frame header is not a JSON object")
+        body = data[_LEN.size + n :]
+        if header.get("compression") == "zstd":
+            body = zstandard.ZstdDecompressor().decompress(body, max_output_size=MAX_FRAME_BYTES)
+        elif "compression" in header:
+            raise FrameCodecError(f"frame compression {header['compression']!r} unknown")
+        array = np.load(io.BytesIO(body), allow_pickle=False)
+    except (ValueError, EOFError, OSError, zstandard.ZstdError) as e:
+        if isinstance(e, FrameCodecError):
+            raise
         raise FrameCodecError(f"frame record unreadable: {e}") from None
-    if not isinstance(header, dict):
-        raise FrameCodecError("frame header is not a JSON object")
     return header, array

@@ -158,12 +158,14 @@ class McapRecorder:
         if t_s is not None:
             self._last_flush_s = t_s
 
-    def record(self, topic: str, msg: Any) -> None:
-        """Write one bus message (its own `t_s` is the log time)."""
+    def record(self, topic: str, msg: Any, packed: bytes | None = None) -> None:
+        """Write one bus message (its own `t_s` is the log time). `packed`: the lossless replay copy
+        of a camera / ToF frame, already made by `pack_replay_input` in another thread."""
         t_s = float(getattr(msg, "t_s", 0.0))
         kind = type(msg).__name__
         if self.replay_inputs and kind in ("CameraFrame", "ToFFrame"):
-            self._write_replay_input(topic, msg, kind)
+            data = packed if packed is not None else pack_replay_input(msg)
+            self._write(f"{REPLAY_PREFIX}{topic}", "", None, data, float(msg.t_s))
         if kind == "CameraFrame":
             ok, jpg = cv2.imencode(".jpg", msg.image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
             if ok:
@@ -221,23 +223,23 @@ class McapRecorder:
             topic = f"{topic}/raw"
         self._write(topic, f"flightd.{kind}", _schema_of(msg), to_jsonable(msg), t_s)
 
-    def _write_replay_input(self, topic: str, msg: Any, kind: str) -> None:
-        header: dict[str, Any] = {"t_s": float(msg.t_s), "frame_id": int(msg.frame_id)}
-        if kind == "CameraFrame":
-            header["kind"] = "rgb"
-            angle = msg.arm_angle_rad
-            header["arm_angle_rad"] = float(angle) if angle is not None and math.isfinite(angle) else None
-            array = msg.image
-        else:
-            header["kind"] = "tof"
-            array = msg.points_m
-        self._write(f"{REPLAY_PREFIX}{topic}", "", None, encode_frame(header, array), float(msg.t_s))
-
     def close(self) -> None:
         if not self.closed:
             self._writer.finish()
             self._file.close()
             self.closed = True
+
+
+def pack_replay_input(msg: Any, zstd_level: int | None = None) -> bytes:
+    """The lossless replay record of a CameraFrame or ToFFrame (flightd.record.frames)."""
+    header: dict[str, Any] = {"t_s": float(msg.t_s), "frame_id": int(msg.frame_id)}
+    if type(msg).__name__ == "CameraFrame":
+        angle = msg.arm_angle_rad
+        header["kind"] = "rgb"
+        header["arm_angle_rad"] = float(angle) if angle is not None and math.isfinite(angle) else None
+        return encode_frame(header, msg.image, zstd_level=zstd_level)
+    header["kind"] = "tof"
+    return encode_frame(header, msg.points_m, zstd_level=zstd_level)
 
 
 def read_messages(path: str | Path) -> list[tuple[str, int, dict[str, Any]]]:

@@ -23,13 +23,15 @@ from typing import Any
 
 from flightd.bus import Bus
 from flightd.log import get_logger
-from flightd.record.mcap_log import McapRecorder
+from flightd.record.mcap_log import McapRecorder, pack_replay_input
 from flightd.record.tlog import TlogWriter
 
 log = get_logger("flightd.record")
 
 MAX_PENDING = 4096  # messages waiting for the writer thread: ~20 s of 200 Hz odometry
 MAX_PENDING_FRAMES = 8  # camera / ToF frames among them (a raw 1440x1080 frame is 4.7 MB)
+PACK_THREADS = 2  # lossless replay copies are zstd-compressed in parallel (zstandard releases the GIL)
+PACK_ZSTD_LEVEL = 1  # as small as level 3 on camera frames (1.11 vs 1.10 MB), a little faster
 FRAME_TYPES = ("CameraFrame", "ToFFrame")
 
 DEFAULT_TOPICS = (
@@ -64,6 +66,7 @@ class RecorderTask:
         self.mcap: McapRecorder | None = None
         self.tlog: TlogWriter | None = None
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="recorder")
+        self._pack_pool = ThreadPoolExecutor(PACK_THREADS, thread_name_prefix="recorder-pack")
         self._tasks: list[asyncio.Task[None]] = []
         self._lock = threading.Lock()  # the pending counters change on the loop and in the writer
         self._pending = 0
@@ -113,7 +116,12 @@ class RecorderTask:
                 return
             self._pending += 1
             self._pending_frames += frame
-        fut = self._pool.submit(rec.record, topic, msg)  # one thread: FIFO, arrival order kept
+        if frame and rec.replay_inputs:
+            packing = self._pack_pool.submit(pack_replay_input, msg, PACK_ZSTD_LEVEL)
+            # The writer takes jobs in order and waits for this one's packing only when it is due.
+            fut = self._pool.submit(lambda: rec.record(topic, msg, packing.result()))
+        else:
+            fut = self._pool.submit(rec.record, topic, msg)  # one thread: FIFO, arrival order kept
         fut.add_done_callback(lambda f: self._written(f, frame))
 
     def _written(self, fut: Future[None], frame: bool) -> None:

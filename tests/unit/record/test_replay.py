@@ -176,10 +176,10 @@ async def test_a_slow_frame_write_does_not_make_the_recorder_miss_odometry(tmp_p
 
     real = McapRecorder.record
 
-    def slow(self, topic, msg):
+    def slow(self, topic, msg, packed=None):
         if topic == "/camera":
             _time.sleep(0.05)
-        real(self, topic, msg)
+        real(self, topic, msg, packed)
 
     monkeypatch.setattr(McapRecorder, "record", slow)
     bus = Bus()
@@ -194,7 +194,7 @@ async def test_a_slow_frame_write_does_not_make_the_recorder_miss_odometry(tmp_p
     await rec.stop()
     kinds = [k for k, _ in read_inputs(path, (CAMERA, ODOMETRY))]
     assert kinds.count(ODOMETRY) == 200
-    assert kinds.count(CAMERA) == 20 - rec.write_dropped
+    assert kinds.count(CAMERA) == 20 - rec.write_dropped and rec.write_errors == 0
     assert odo.stats.dropped == 0
 
 
@@ -280,3 +280,25 @@ def test_a_recording_cut_short_by_a_crash_replays_what_was_complete(flight, tmp_
     full, half = replay_file(scene.profile(), flight), replay_file(scene.profile(), cut)
     assert 0 < half.inputs[CAMERA] < full.inputs[CAMERA]
     assert replay_file(scene.profile(), cut).sha256 == half.sha256
+
+
+def test_frames_packed_with_zstd_round_trip_and_bad_records_are_refused():
+    from flightd.record.frames import FrameCodecError, decode_frame, encode_frame
+
+    rng = np.random.default_rng(5)
+    arr = rng.normal(0, 1, (30, 40, 3)).astype(np.float32)
+    arr[3, 4] = np.nan
+    for level in (None, 1):
+        header, back = decode_frame(encode_frame({"t_s": 1.5, "frame_id": 2}, arr, zstd_level=level))
+        assert np.array_equal(back, arr, equal_nan=True) and header["t_s"] == 1.5
+    good = encode_frame({"t_s": 1.0}, arr, zstd_level=1)
+    for bad, why in (
+        (good[:3], "shorter"),
+        (good[:40], "unreadable"),
+        (b"\xff\xff\xff\x7f" + good[4:], "length"),
+    ):
+        with pytest.raises(FrameCodecError, match=why):
+            decode_frame(bad)
+    odd = encode_frame({"t_s": 1.0, "compression": "brotli"}, arr)
+    with pytest.raises(FrameCodecError, match="brotli"):
+        decode_frame(odd)
