@@ -27,7 +27,6 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def app_profile(port: int = 14560, depth: str = "plane") -> Profile:
-    base = scene.profile()
     return load(
         Profile,
         {
@@ -44,7 +43,6 @@ def app_profile(port: int = 14560, depth: str = "plane") -> Profile:
                 "enabled": True,
                 "detector": {"type": "blob", "blob": {"min_area_px2": 20, "max_area_px2": 400}},
                 "depth": {"method": depth},
-                "tracking": {"max_tracks": base.perception.tracking.max_tracks},
             },
             "operator": {"enabled": True, "url": f"udpin:127.0.0.1:{port}"},
         },
