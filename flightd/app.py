@@ -253,7 +253,7 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
     )
     sensors = make_sensors(profile, bus, clock)
     perception = make_perception(profile, bus) if profile.perception.enabled else None
-    recorder = RecorderTask(bus, profile.record.directory)
+    recorder = RecorderTask(bus, profile.record.directory, replay_inputs=profile.record.replay_inputs)
     link.raw_listeners.append(recorder.on_mavlink)
     tracking = None
     if profile.perception.enabled:
@@ -266,7 +266,11 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
             p.landing_target_rate_hz,
             math.radians(profile.servo.initial_angle_deg),
         )
-    operator = make_operator(profile, bus, clock, control, recorder) if profile.operator.enabled else None
+    operator = (
+        make_operator(profile, bus, clock, control, recorder, link=link, perception=perception)
+        if profile.operator.enabled
+        else None
+    )
     return App(
         profile,
         bus,
@@ -283,10 +287,18 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
 
 
 def make_operator(
-    profile: Profile, bus: Bus, clock: LinkClock, control: ControlTask, recorder: RecorderTask
+    profile: Profile,
+    bus: Bus,
+    clock: LinkClock,
+    control: ControlTask,
+    recorder: RecorderTask,
+    *,
+    link: MavlinkConnection | None = None,
+    perception: PerceptionTask | None = None,
 ) -> OperatorServer:
-    """The operator link. PARAM_SETs of control values reach the running core at once; record
-    start/stop drive the recorder."""
+    """The operator link. PARAM_SETs of control values reach the running core at once, detector and
+    depth values the perception task between two frames; record start/stop drive the recorder.
+    Introspection providers: `top` here; more are one line each (`server.providers[name] = fn`)."""
     op = profile.operator
     signing = None
     if op.signing.key_file:
@@ -300,6 +312,9 @@ def make_operator(
     def retune(key: str, value: Any) -> None:
         if key.startswith("control."):
             control.core.cfg = core_config(params.config)
+        elif key.startswith("perception.") and perception is not None:
+            p = params.config.perception
+            perception.retune(p.detector, p.depth)  # raises: ParamTable rolls the value back
 
     params.on_change(retune)
 
@@ -317,7 +332,16 @@ def make_operator(
         allowed_system_ids=tuple(op.allowed_system_ids),
         telemetry_rate_hz=op.telemetry_rate_hz,
     )
-    return OperatorServer(cfg, params, bus, clock.now_s, handlers={"record": record})
+    server = OperatorServer(cfg, params, bus, clock.now_s, handlers={"record": record})
+    server.providers["top"] = lambda: {
+        "topics": bus.top(),
+        "link": link.status() if link is not None else {},
+        "operator_link": server.status(),
+    }
+    server.providers["recorder"] = recorder.status
+    if perception is not None:
+        server.providers["perception"] = perception.status
+    return server
 
 
 def camera_model(profile: Profile) -> KannalaBrandtCamera:
@@ -350,7 +374,9 @@ def make_sensors(profile: Profile, bus: Bus, clock: LinkClock) -> list[Any]:
     return out
 
 
-def make_perception(profile: Profile, bus: Bus) -> PerceptionTask:
+def make_perception(
+    profile: Profile, bus: Bus, *, timer: Callable[[], float] = time.perf_counter
+) -> PerceptionTask:
     p = profile.perception
     cam = camera_model(profile)
     rig = RigExtrinsics(p.rig)
@@ -360,5 +386,10 @@ def make_perception(profile: Profile, bus: Bus) -> PerceptionTask:
     else:
         depth = NormalEstimation(p.depth.plane, cam, rig)
     return PerceptionTask(
-        bus, make_detector(p.detector), depth, p.depth, math.radians(profile.servo.initial_angle_deg)
+        bus,
+        make_detector(p.detector, timer=timer),
+        depth,
+        p.depth,
+        math.radians(profile.servo.initial_angle_deg),
+        p.detector,
     )

@@ -162,7 +162,9 @@ class SensorsSection:
     tof: str = param("none", doc="ToF backend", choices=("none", "sim", "replay"))
     sim_host: str = param("127.0.0.1", doc="flightd sim sensor stream host")
     sim_port: int = param(14600, "", 1, 65535, "flightd sim sensor stream TCP port")
-    replay_dir: str = param("", doc="replay: directory with frames.jsonl")
+    replay_dir: str = param(
+        "", doc="replay: directory with frames.jsonl, or a recording (.mcap) made with record.replay_inputs"
+    )
     stall_timeout_s: float = param(0.5, "s", 0.05, 30.0, "a source silent this long is reported stalled")
 
 
@@ -182,6 +184,11 @@ class PerceptionSection:
 class RecordSection:
     directory: str = param("flights", doc="where recordings (.mcap + .tlog) are written")
     autostart: bool = param(False, doc="start recording at start-up (else: operator record start)")
+    replay_inputs: bool = param(
+        False,
+        doc="also write every camera and ToF frame losslessly (raw arrays, zstd chunks) so "
+        "`flightd replay` reruns perception bit for bit; large files",
+    )
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from flightd.bus import Bus
 from flightd.log import get_logger
 from flightd.msgs import CameraFrame, Detections, Detections3D, ServoState, ToFFrame, WallPlane
 from flightd.perception.depth import DepthConfig, DepthFusion, DepthLookup, NormalEstimation, PlaneDepth
-from flightd.perception.detector import MeteredDetector
+from flightd.perception.detector import DetectorConfig, MeteredDetector
 
 log = get_logger("flightd.perception")
 
@@ -36,9 +36,13 @@ class PerceptionTask:
         depth: DepthFusion | NormalEstimation,
         depth_config: DepthConfig,
         default_arm_angle_rad: float = 0.0,
+        detector_config: DetectorConfig | None = None,
     ) -> None:
         self.detector = detector
         self.depth = depth
+        # What the running objects were built from; retune() compares against these.
+        self._detector_config = detector_config or DetectorConfig()
+        self._depth_config = depth_config
         self.lookup = DepthLookup(depth_config.lookup)
         self.camera = bus.topic("camera", CameraFrame)
         self.tof = bus.topic("tof", ToFFrame)
@@ -81,11 +85,30 @@ class PerceptionTask:
             dets = await loop.run_in_executor(
                 self._det_pool, self.detector.detect, frame.image, frame.t_s, frame.frame_id
             )
-            self.t_det.publish(dets)
-            d3 = self.lookup.lift(dets)
-            self.points_total += len(d3.points)
-            self.points_valid += sum(1 for p in d3.points if p.valid)
-            self.t_det3.publish(d3)
+            self._publish_detections(dets)
+
+    def process_camera(self, frame: CameraFrame) -> Detections3D:
+        """One camera frame on the calling thread (replay: no executor, nothing reordered)."""
+        return self._publish_detections(self.detector.detect(frame.image, frame.t_s, frame.frame_id))
+
+    def process_tof(self, tof: ToFFrame) -> bool:
+        """One ToF frame on the calling thread (replay); False when depth failed for it."""
+        try:
+            result = self._depth_of(tof, self.arm_angle_for(None))
+        except Exception:  # as in the live loop: a bad cloud must not stop depth for the next one
+            self.depth_errors += 1
+            log.exception("depth failed", frame_id=tof.frame_id)
+            return False
+        self._publish_depth(result)
+        return True
+
+    def _publish_detections(self, dets: Detections) -> Detections3D:
+        self.t_det.publish(dets)
+        d3 = self.lookup.lift(dets)
+        self.points_total += len(d3.points)
+        self.points_valid += sum(1 for p in d3.points if p.valid)
+        self.t_det3.publish(d3)
+        return d3
 
     async def _tof_loop(self) -> None:
         loop = asyncio.get_running_loop()
@@ -99,15 +122,41 @@ class PerceptionTask:
                 self.depth_errors += 1
                 log.exception("depth failed", frame_id=tof.frame_id)
                 continue
-            self.depth_frames += 1
-            self.lookup.push(result)
-            if isinstance(result, PlaneDepth):
-                self.t_plane.publish(result.plane)
+            self._publish_depth(result)
+
+    def _publish_depth(self, result: Any) -> None:
+        self.depth_frames += 1
+        self.lookup.push(result)
+        if isinstance(result, PlaneDepth):
+            self.t_plane.publish(result.plane)
 
     def _depth_of(self, tof: ToFFrame, angle: float) -> Any:
-        if isinstance(self.depth, DepthFusion):
-            return self.depth.fuse(tof, angle)
-        return self.depth.estimate(tof, angle)
+        depth = self.depth  # one read per frame: retune() swaps whole objects between frames
+        if isinstance(depth, DepthFusion):
+            return depth.fuse(tof, angle)
+        return depth.estimate(tof, angle)
+
+    def retune(self, detector: DetectorConfig, depth: DepthConfig) -> None:
+        """Live tuning (operator PARAM_SET): new detector and depth objects are built here first, and
+        only when both could be built are they handed over, each as one reference swap that the
+        worker thread picks up before its next frame; a frame in flight finishes on the old ones.
+        Raises (ConfigError / ValueError) with nothing changed when a setting cannot apply."""
+        new_core = None
+        if detector != self._detector_config:
+            new_core = self.detector.retuned_core(detector)
+        new_depth: DepthFusion | NormalEstimation | None = None
+        if depth.fusion != self._depth_config.fusion or depth.plane != self._depth_config.plane:
+            old = self.depth
+            if isinstance(old, DepthFusion):
+                new_depth = DepthFusion(depth.fusion, old.camera_full, old.extrinsics)
+            else:
+                new_depth = NormalEstimation(depth.plane, old.camera, old.extrinsics)
+        if new_core is not None:
+            self.detector.swap_core(new_core)
+        if new_depth is not None:
+            self.depth = new_depth
+        self._detector_config, self._depth_config = detector, depth
+        log.info("perception retuned", detector=new_core is not None, depth=new_depth is not None)
 
     def status(self) -> dict[str, Any]:
         last = self.t_det3.latest()
