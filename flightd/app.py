@@ -267,7 +267,9 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
             math.radians(profile.servo.initial_angle_deg),
         )
     operator = (
-        make_operator(profile, bus, clock, control, recorder, link=link, perception=perception)
+        make_operator(
+            profile, bus, clock, control, recorder, link=link, perception=perception, tracking=tracking
+        )
         if profile.operator.enabled
         else None
     )
@@ -295,6 +297,7 @@ def make_operator(
     *,
     link: MavlinkConnection | None = None,
     perception: PerceptionTask | None = None,
+    tracking: TrackingTask | None = None,
 ) -> OperatorServer:
     """The operator link. PARAM_SETs of control values reach the running core at once, detector and
     depth values the perception task between two frames; record start/stop drive the recorder.
@@ -341,6 +344,12 @@ def make_operator(
     server.providers["recorder"] = recorder.status
     if perception is not None:
         server.providers["perception"] = perception.status
+    if tracking is not None:
+        server.providers["targets"] = tracking.status
+    mission = control.core.mission
+    if mission is not None:
+        server.providers["policies"] = mission.policies_view
+        server.providers["mission"] = mission.status
     return server
 
 
@@ -392,4 +401,5 @@ def make_perception(
         p.depth,
         math.radians(profile.servo.initial_angle_deg),
         p.detector,
+        wall=NormalEstimation(p.depth.plane, cam, rig) if p.depth.method == "fusion" else None,
     )

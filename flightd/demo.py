@@ -1,10 +1,11 @@
-"""`flightd demo`: the main job, end to end in simulation.
+"""`flightd demo`: the main job, the peg-insertion mission end to end in simulation.
 
-Starts `flightd sim` and `flightd run` as separate processes on free loopback ports, lets the
-daemon fly its plan (until the peg-insertion mission exists: take off, hold, move 1 m north, 1 m
-east, back, land), watches as a ground station, and reports what happened from the simulator's
-ground truth: the timeline, how far the true vehicle was from each hold point, and whether the
-plan finished with the vehicle landed and disarmed.
+Starts `flightd sim` (rendering RGB + ToF, simulating the tip touching the wall) and `flightd run`
+as separate processes on free loopback ports. The daemon takes off, flies the mission (ACQUIRE the
+8 mm hole, ALIGN at the standoff, APPROACH, CONTACT, HOLD >= 10 s, RETREAT) and lands; a ground
+station watches. Each run is scored from the simulator's ground truth: whether the tip sat in the
+hole for 10 s, its error in the wall plane, the time to contact, aborts and the tracker's error.
+`--json` prints one JSON object per run; `--plot` draws the trajectory, tip error and states.
 """
 
 from __future__ import annotations
@@ -22,9 +23,22 @@ from typing import Any
 
 from flightd.harness import GcsObserver, SitlPorts, read_truth, start_daemon, start_sim
 
-DEMO_TIMEOUT_S = 240.0  # wall-clock cap on one run at speed 1
-HOLD_SETTLE_S = 1.0  # ignore the first second of a hold: the vehicle is still arriving
-HOLD_ERROR_LIMIT_M = 0.10  # a hold farther than this from its point fails the run
+DEMO_TIMEOUT_S = 420.0  # wall-clock cap on one run at speed 1
+CONTACT_HOLD_S = 10.0  # the tip seated in the hole this long is a success (thesis 4.3)
+DEFAULT_SCENARIO = "profiles/scenarios/peg_insertion.yaml"
+DEFAULT_PROFILE = "profiles/sitl_mission.yaml"
+
+
+MISSION_EVENTS = (
+    "control state",
+    "plan step",
+    "mission state",
+    "autopilot connected",
+    "autopilot link lost",
+    "mission command refused",
+)
+NEAR_M = 1.0  # tracker error "within 1 m" of the camera
+FAR_BAND_M = (2.5, 3.5)  # and "at 3 m"
 
 
 async def one_run(seed: int, speed: float, scenario: str | None, profile: str, quiet: bool) -> dict[str, Any]:
@@ -32,11 +46,14 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
     tmp = tempfile.mkdtemp(prefix="flightd-demo-")
     truth_path = str(Path(tmp) / "truth.jsonl")
     t0 = time.monotonic()
-    sim = await start_sim(ports, scenario=scenario, speed=speed, seed=seed, truth_log=truth_path)
+    sim = await start_sim(
+        ports, scenario=scenario, speed=speed, seed=seed, truth_log=truth_path, extra=("--sensor-port", "0")
+    )
+    sensor_port = sim.find("sim ready")[0]["sensor_port"]
     gcs = GcsObserver(ports.gcs)
     await gcs.start()
-    daemon = await start_daemon(ports, profile=profile)
-    result: dict[str, Any] = {"seed": seed, "speed": speed}
+    daemon = await start_daemon(ports, profile=profile, overrides=(f"sensors.sim_port={sensor_port}",))
+    result: dict[str, Any] = {"seed": seed, "speed": speed, "scenario": scenario or "built-in", "profile": profile}
     reason = ""
     try:
 
@@ -44,32 +61,23 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
             if not quiet:
                 print(f"[{time.monotonic() - t0:6.1f}s] {msg}", flush=True)
 
-        say(f"sim up (offboard port {ports.offboard}, gcs port {ports.gcs}); daemon starting")
-        seen: set[int] = set()
+        say(f"sim up (offboard {ports.offboard}, gcs {ports.gcs}, sensors {sensor_port}); daemon starting")
+        seen = 0
         deadline = time.monotonic() + DEMO_TIMEOUT_S / max(1.0, speed)
         while time.monotonic() < deadline:
-            for i, e in enumerate(daemon.events):
-                if i in seen:
-                    continue
-                seen.add(i)
-                ev = e.get("event")
-                if ev in (
-                    "control state",
-                    "plan step",
-                    "autopilot connected",
-                    "autopilot request accepted",
-                    "autopilot link lost",
-                    "odometry streaming",
-                ):
+            for e in daemon.events[seen:]:
+                if e.get("event") in MISSION_EVENTS:
                     detail = {
                         k: v for k, v in e.items() if k not in ("event", "timestamp", "level", "component")
                     }
-                    say(f"daemon: {ev} {detail}")
-            done = daemon.find("control state")
-            if any(d.get("mode") == "done" for d in done) and not gcs.armed and gcs.heartbeats > 0:
+                    say(f"daemon: {e.get('event')} {detail}")
+            seen = len(daemon.events)
+            states = daemon.find("control state")
+            if any(d.get("mode") == "done" for d in states) and not gcs.armed and gcs.heartbeats > 0:
                 break
-            if any(d.get("mode") == "hold" for d in done):
-                reason = next(d.get("reason", "") for d in done if d.get("mode") == "hold")
+            holds = [d for d in states if d.get("mode") == "hold"]
+            if holds:
+                reason = f"control hold: {holds[0].get('reason', '')}"
                 break
             if daemon.proc.returncode is not None:
                 reason = f"daemon exited with {daemon.proc.returncode}"
@@ -83,63 +91,80 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
         await gcs.close()
         rc_sim = await sim.stop()
     truth = read_truth(truth_path)
-    steps = daemon.find("plan step")
-    result.update(evaluate(truth, steps, gcs.estimate))
+    result.update(evaluate(truth, daemon.find("mission state")))
+    result["mission_timeline"] = [(e.get("t_s"), e.get("state")) for e in daemon.find("mission state")]
     result["wall_s"] = round(time.monotonic() - t0, 1)
     result["daemon_exit"] = rc_daemon
     result["sim_exit"] = rc_sim
-    result["statustext"] = gcs.statustext[-10:]
     result["truth_log"] = truth_path
-    finished = any(s.get("name") == "land" for s in steps) and not reason
-    worst = result.get("max_hold_error_m")
-    if finished and worst is not None and worst > HOLD_ERROR_LIMIT_M:
-        reason = f"hold error {worst:.3f} m above {HOLD_ERROR_LIMIT_M} m"
-    if finished and not result.get("landed_disarmed"):
-        reason = reason or "plan finished but the vehicle did not land and disarm"
-    result["success"] = finished and not reason
+    if not reason and not result["success"]:
+        reason = result.pop("why_not", "") or "mission did not hold the tip in the hole for 10 s"
+    result.pop("why_not", None)
     if reason:
+        result["success"] = False
         result["reason"] = reason
     return result
 
 
-def evaluate(
-    truth: list[dict[str, Any]],
-    steps: list[dict[str, Any]],
-    estimate: list[tuple[float, tuple[float, float, float]]] | None = None,
-) -> dict[str, Any]:
-    """Per hold step, after HOLD_SETTLE_S: the true vehicle's distance from the hold point (what
-    matters), and the autopilot estimate's distance (what the controller sees; the difference is the
-    estimator's drift)."""
-    holds: list[dict[str, Any]] = []
-    for i, s in enumerate(steps):
-        if not str(s.get("name", "")).startswith("hold"):
-            continue
-        t_start = float(s["t_s"]) + HOLD_SETTLE_S
-        t_end = float(steps[i + 1]["t_s"]) if i + 1 < len(steps) else t_start
-        ref = s["ref_p_ned_m"]
-        errs = [math.dist(r["p_ned_m"], ref) for r in truth if t_start <= r["t_s"] <= t_end]
-        est = [math.dist(p, ref) for t, p in (estimate or []) if t_start <= t <= t_end]
-        if errs:
-            holds.append(
-                {
-                    "est_mean_error_m": round(statistics.fmean(est), 4) if est else None,
-                    "step": s["name"],
-                    "index": s["index"],
-                    "ref_p_ned_m": ref,
-                    "mean_error_m": round(statistics.fmean(errs), 4),
-                    "max_error_m": round(max(errs), 4),
-                    "samples": len(errs),
-                }
-            )
-    out: dict[str, Any] = {"holds": holds}
-    if holds:
-        out["max_hold_error_m"] = max(h["max_error_m"] for h in holds)
-        out["mean_hold_error_m"] = round(statistics.fmean(h["mean_error_m"] for h in holds), 4)
+def evaluate(truth: list[dict[str, Any]], mission: list[dict[str, Any]]) -> dict[str, Any]:
+    """Score one run from the simulator's truth log and the daemon's mission transitions.
+
+    success: the tip sat in the hole, touching, for >= CONTACT_HOLD_S without a break (truth);
+    ee_error_mm: median true tip-to-hole-centre distance in the wall plane over that hold;
+    time_to_contact_s: from the mission's ACQUIRE to its first CONTACT; aborts: transitions to ABORT;
+    tracker_error_cm: mean |estimate - truth| of the target in the body frame over the mission, from
+    the LANDING_TARGET messages the daemon sent (the simulator pairs each with the true target).
+    """
+    out: dict[str, Any] = {}
+    t_acquire = next((float(e["t_s"]) for e in mission if e.get("state") == "acquire"), None)
+    t_contact = next((float(e["t_s"]) for e in mission if e.get("state") == "contact"), None)
+    out["time_to_contact_s"] = (
+        round(t_contact - t_acquire, 2) if t_acquire is not None and t_contact is not None else None
+    )
+    out["aborts"] = sum(1 for e in mission if e.get("state") == "abort")
+    out["abort_reasons"] = [e.get("reason", "") for e in mission if e.get("state") == "abort"]
+    out["mission_states"] = [e.get("state") for e in mission]
+    # longest unbroken stretch of the tip seated in the hole
+    best: list[dict[str, Any]] = []
+    run: list[dict[str, Any]] = []
+    for r in truth:
+        if r.get("in_hole") and r.get("touching"):
+            run.append(r)
+            if len(run) > len(best):
+                best = list(run)
+        else:
+            run = []
+    hold_s = (best[-1]["t_s"] - best[0]["t_s"]) if len(best) > 1 else 0.0
+    out["contact_hold_s"] = round(hold_s, 2)
+    errs = [r["tip_lateral_error_m"] for r in best if r.get("tip_lateral_error_m") is not None]
+    out["ee_error_mm"] = round(1000 * statistics.median(errs), 2) if errs else None
+    if not best:
+        lat = [r["tip_lateral_error_m"] for r in truth if r.get("touching") and r.get("tip_lateral_error_m")]
+        if lat:
+            out["ee_error_mm"] = round(1000 * statistics.median(lat), 2)
+    pairs = [
+        (r["target_est_body_m"], r["target_true_body_m"])
+        for r in truth
+        if r.get("target_est_body_m") is not None and r.get("target_true_body_m") is not None
+    ]
+    errs_m = [math.dist(e, t) for e, t in pairs]
+    out["tracker_error_cm"] = round(100 * statistics.fmean(errs_m), 2) if errs_m else None
+    near = [math.dist(e, t) for e, t in pairs if math.hypot(*t) <= NEAR_M + 0.45]
+    far = [math.dist(e, t) for e, t in pairs if FAR_BAND_M[0] <= math.hypot(*t) <= FAR_BAND_M[1]]
+    out["tracker_error_near_cm"] = round(100 * statistics.fmean(near), 2) if near else None
+    out["tracker_error_far_cm"] = round(100 * statistics.fmean(far), 2) if far else None
+    out["tracker_samples"] = len(pairs)
+    out["success"] = hold_s >= CONTACT_HOLD_S - 0.05
+    if not out["success"]:
+        if t_contact is None:
+            out["why_not"] = "no contact"
+        elif not best:
+            out["why_not"] = "touched, but the tip never sat in the hole"
+        else:
+            out["why_not"] = f"tip in the hole for {hold_s:.1f} s only"
     if truth:
         last = truth[-1]
-        out["final_p_ned_m"] = [round(c, 3) for c in last["p_ned_m"]]
         out["landed_disarmed"] = (not last.get("armed", True)) and abs(last["p_ned_m"][2]) < 0.05
-        out["flight_time_s"] = round(sum(1 for r in truth if r.get("armed")) / 20.0, 1)  # truth log at 20 Hz
     return out
 
 
@@ -149,26 +174,36 @@ def plot(results: list[dict[str, Any]], truth_paths: list[str], path: str) -> No
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.5))
     for tp, res in zip(truth_paths, results, strict=True):
         rows = read_truth(tp)
         if not rows:
             continue
-        t = [r["t_s"] for r in rows]
-        ax[0].plot(
-            [r["p_ned_m"][1] for r in rows], [r["p_ned_m"][0] for r in rows], label=f"seed {res['seed']}"
-        )
-        for k, lab in ((0, "north"), (1, "east"), (2, "down")):
-            ax[1].plot(t, [r["p_ned_m"][k] for r in rows], label=lab)
-        for h in res.get("holds", []):
-            ax[0].plot(h["ref_p_ned_m"][1], h["ref_p_ned_m"][0], "kx")
-    ax[0].set_xlabel("east [m]")
-    ax[0].set_ylabel("north [m]")
-    ax[0].set_title("true track (x: hold points)")
-    ax[0].axis("equal")
+        lab = f"seed {res['seed']}" + ("" if res["success"] else " (failed)")
+        ax[0].plot([r["p_ned_m"][0] for r in rows], [-r["p_ned_m"][2] for r in rows], label=lab)
+        t = [r["t_s"] for r in rows if r.get("tip_lateral_error_m") is not None]
+        e = [1000 * r["tip_lateral_error_m"] for r in rows if r.get("tip_lateral_error_m") is not None]
+        ax[1].semilogy(t, e, label=lab)
+        seated = [r["t_s"] for r in rows if r.get("in_hole") and r.get("touching")]
+        if seated:
+            ax[1].axvspan(seated[0], seated[-1], alpha=0.1, color="green")
+    ax[0].axvline(3.0, color="k", lw=2)
+    ax[0].set_xlabel("north [m] (wall at 3 m)")
+    ax[0].set_ylabel("height [m]")
+    ax[0].set_title("true trajectory (side view)")
+    ax[1].axhline(2.5, color="r", ls="--", lw=1, label="hole radius - tip radius")
     ax[1].set_xlabel("sim time [s]")
-    ax[1].set_ylabel("position [m]")
-    ax[1].legend()
+    ax[1].set_ylabel("tip to hole centre, wall plane [mm]")
+    ax[1].set_title("tip error (green: seated in the hole)")
+    ax[1].legend(fontsize=7)
+    order = ["acquire", "align", "approach", "contact", "hold", "retreat", "done", "abort"]
+    for res in results:
+        tr = res.get("mission_timeline", [])
+        if tr:
+            ax[2].step([x[0] for x in tr], [order.index(x[1]) if x[1] in order else -1 for x in tr], where="post")
+    ax[2].set_yticks(range(len(order)), order)
+    ax[2].set_xlabel("sim time [s]")
+    ax[2].set_title("mission state")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -177,23 +212,27 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="flightd demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--scenario", help="simulator scenario YAML (default: the simulator's built-in)")
-    ap.add_argument("--profile", default="profiles/sitl.yaml")
+    ap.add_argument("--scenario", default=DEFAULT_SCENARIO, help=f"simulator scenario YAML ({DEFAULT_SCENARIO})")
+    ap.add_argument("--profile", default=DEFAULT_PROFILE, help=f"daemon profile ({DEFAULT_PROFILE})")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--runs", type=int, default=1, help="runs with seeds seed, seed+1, ...")
     ap.add_argument("--speed", type=float, default=1.0, help="simulation speed-up (2 = twice real time)")
     ap.add_argument("--json", action="store_true", help="one JSON object per run on stdout")
     ap.add_argument("--plot", metavar="FILE.png")
     args = ap.parse_args(argv)
+    if args.runs < 1 or not args.speed > 0:
+        ap.error("--runs must be >= 1 and --speed > 0")
 
     results: list[dict[str, Any]] = []
     for k in range(args.runs):
         res = asyncio.run(one_run(args.seed + k, args.speed, args.scenario, args.profile, quiet=args.json))
         results.append(res)
         if args.json:
-            print(json.dumps(res), flush=True)
+            print(json.dumps({k: v for k, v in res.items() if k != "mission_timeline"}), flush=True)
         else:
             print_summary(res)
+    if len(results) > 1 and not args.json:
+        print_table(results)
     if args.plot:
         plot(results, [r["truth_log"] for r in results], args.plot)
         if not args.json:
@@ -208,16 +247,27 @@ def print_summary(res: dict[str, Any]) -> None:
         + (f"  reason: {res['reason']}" if res.get("reason") else "")
     )
     print(
-        f"  {'hold step':<12} {'hold point NED [m]':<24} {'true mean [m]':>13} {'true max [m]':>12} "
-        f"{'estimate mean [m]':>17}"
+        f"  tip error {res.get('ee_error_mm')} mm, seated {res.get('contact_hold_s')} s, "
+        f"contact after {res.get('time_to_contact_s')} s, aborts {res.get('aborts')}"
     )
-    for h in res.get("holds", []):
-        ref = ", ".join(f"{c:+.2f}" for c in h["ref_p_ned_m"])
-        est = h.get("est_mean_error_m")
-        est_s = f"{est:>17.3f}" if est is not None else f"{'-':>17}"
-        print(f"  {h['step']:<12} {ref:<24} {h['mean_error_m']:>13.3f} {h['max_error_m']:>12.3f} {est_s}")
     print(
-        f"  final position {res.get('final_p_ned_m')}  landed & disarmed: {res.get('landed_disarmed')}"
-        f"  flight time {res.get('flight_time_s')} s"
+        f"  tracker error {res.get('tracker_error_cm')} cm (within 1 m: {res.get('tracker_error_near_cm')}, "
+        f"at ~3 m: {res.get('tracker_error_far_cm')}), landed & disarmed: {res.get('landed_disarmed')}"
     )
+    print(f"  mission: {' -> '.join(str(s) for s in res.get('mission_states', []))}")
     sys.stdout.flush()
+
+
+def print_table(results: list[dict[str, Any]]) -> None:
+    ok = [r for r in results if r["success"]]
+    errs = sorted(r["ee_error_mm"] for r in results if r.get("ee_error_mm") is not None)
+    print()
+    print(f"{'seed':>5} {'success':>8} {'ee_error_mm':>12} {'contact_s':>10} {'held_s':>7} {'aborts':>7} {'trk_cm':>7}")
+    for r in results:
+        print(
+            f"{r['seed']:>5} {r['success']!s:>8} {r.get('ee_error_mm')!s:>12} "
+            f"{r.get('time_to_contact_s')!s:>10} {r.get('contact_hold_s')!s:>7} {r.get('aborts')!s:>7} "
+            f"{r.get('tracker_error_cm')!s:>7}"
+        )
+    p95 = errs[min(len(errs) - 1, math.ceil(0.95 * len(errs)) - 1)] if errs else None
+    print(f"success {len(ok)}/{len(results)}; ee_error_mm median {statistics.median(errs) if errs else None}, p95 {p95}")

@@ -202,15 +202,18 @@ def check_fields(obj: Any, prefix: str) -> None:
         lo, hi = f.metadata.get("min"), f.metadata.get("max")
         if lo is None and hi is None:
             continue
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise ConfigError(f"{prefix}.{f.name} must be a finite number, is {v!r}")
-        if isinstance(f.default, int) and not isinstance(f.default, bool) and not float(v).is_integer():
-            raise ConfigError(f"{prefix}.{f.name} must be an integer, is {v!r}")
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            unit = f" {f.metadata['unit']}" if f.metadata.get("unit") else ""
-            raise ConfigError(
-                f"{prefix}.{f.name} must be in [{_fmt(lo, '-inf')}, {_fmt(hi, '+inf')}]{unit}, is {v!r}"
-            )
+        # Vector fields (tuples) have the range per component.
+        for i, x in enumerate(v) if isinstance(v, tuple | list) else ((None, v),):
+            name = f.name if i is None else f"{f.name}[{i}]"
+            if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+                raise ConfigError(f"{prefix}.{name} must be a finite number, is {x!r}")
+            if isinstance(f.default, int) and not isinstance(f.default, bool) and not float(x).is_integer():
+                raise ConfigError(f"{prefix}.{name} must be an integer, is {x!r}")
+            if (lo is not None and x < lo) or (hi is not None and x > hi):
+                unit = f" {f.metadata['unit']}" if f.metadata.get("unit") else ""
+                raise ConfigError(
+                    f"{prefix}.{name} must be in [{_fmt(lo, '-inf')}, {_fmt(hi, '+inf')}]{unit}, is {x!r}"
+                )
 
 
 def _check_range(v: float, meta: Mapping[str, Any], where: str) -> None:

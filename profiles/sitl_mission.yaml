@@ -20,6 +20,10 @@ perception:
     method: fusion
   tracking:
     max_tracks: 16
+    # Follow the confirmed track nearest the tip's ray (where the vehicle is pointed), not the first
+    # one confirmed: the wall has hole-like distractors. The tip rides 6 cm below the camera, 55 cm ahead.
+    selection: nearest_aim
+    aim_cam: [0.0, 0.108, 0.994]
 operator:
   enabled: true
 control:
@@ -33,10 +37,11 @@ control:
     - {action: land}
   policies:
     enabled: [visual_servo, normal_keeping, distance_keeping, stabilisation, damping, integral, hover]
-    visual_servo: {kp_1ps2: 16.0, kd_1ps: 8.0}   # stiffer than the thesis's: mm precision under gusts
+    visual_servo: {kp_1ps2: 4.0, kd_1ps: 4.0}
     distance_keeping: {time_constant_s: 0.5, kv_1ps: 4.0}
     integral: {ki_1ps3: 1.5}
 mission:
+  acquire_min_s: 3.0                 # hover still: every hole-like spot in view gets confirmed first
   standoff_m: 1.0
   approach_speed_mps: 0.08
   final_approach_distance_m: 0.06    # the last 6 cm: 1 cm/s, only while aligned within 4 mm

@@ -34,7 +34,8 @@ from flightd.tracking.core import TrackEstimate
 
 log = get_logger("flightd.control")
 
-STATE_PUBLISH_PERIOD_S = 0.1  # control_state at 10 Hz besides every change
+STATE_PUBLISH_PERIOD_S = 0.1
+MISSION_LOG_PERIOD_S = 0.5  # the "mission" log line: what the mission sees and commands  # control_state at 10 Hz besides every change
 SHUTDOWN_HOLD_S = 0.3  # hold setpoints streamed before the autopilot is asked to hold
 SHUTDOWN_COMMAND_TIMEOUT_S = 2.0  # the hold-mode request on shutdown
 
@@ -84,6 +85,7 @@ class ControlTask:
         self.tracker_commands = bus.queue("tracker_commands")
         self._last_mission_t = -math.inf
         self._last_mission_state = ""
+        self._last_mission_log_t = -math.inf
         self.contact_timeout_s = 0.5  # an older force reading counts as unknown
         self.setpoint_period_s = 1.0 / setpoint_rate_hz
         self.odometry_timeout_s = odometry_timeout_s
@@ -194,6 +196,24 @@ class ControlTask:
             log.warning("mission command refused", note=note)
         if mo.select_track_id is not None:
             self.tracker_commands.put(mo.select_track_id)
+        if _elapsed(t_s, self._last_mission_log_t) >= MISSION_LOG_PERIOD_S:
+            self._last_mission_log_t = t_s
+            mission = self.core.mission
+            n = mission.plane.n_body if mission is not None and mission.plane is not None else None
+            tgt = self.target.latest()
+            log.info(
+                "mission",
+                t_s=round(t_s, 3),
+                state=str(mo.state),
+                waiting_for=mo.waiting_for,
+                wall_distance_m=_round(out.wall_distance_m),
+                distance_ref_m=_round(mo.distance_ref_m),
+                align_error_m=_round(out.align_error_m),
+                n_wall_body=[round(float(c), 3) for c in n] if n is not None else None,
+                target_id=tgt.track_id if tgt is not None else -1,
+                target_body_m=[round(c, 3) for c in tgt.p_body_frd_m] if tgt is not None and tgt.valid else None,
+                a_body=[round(float(c), 3) for c in out.a_body],
+            )
         state = str(mo.state)
         if state != self._last_mission_state or _elapsed(t_s, self._last_mission_t) >= STATE_PUBLISH_PERIOD_S:
             self._last_mission_t = t_s

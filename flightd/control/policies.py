@@ -237,6 +237,9 @@ class VisualServoConfig:
         choices=("wall_plane", "translational", "full"),
     )
     min_depth_m: float = param(MIN_DEPTH_M, "m", 0.01, 5.0, "targets nearer than this are not servoed (1/Z)")
+    max_speed_mps: float = param(
+        0.3, "m/s", 0.01, 5.0, "the PD's image-velocity reference is capped at this metric speed (Z |s_dot|)"
+    )
 
 
 @dataclass(frozen=True)
@@ -314,7 +317,17 @@ def visual_servo(inp: PolicyInputs, cfg: VisualServoConfig, name: str = "visual_
     w_cam = R_bc.T @ w_b
     L = interaction_matrix(float(s[0]), float(s[1]), Z)
     s_dot = L @ np.concatenate([v_cam, w_cam])
-    s_ddot = -cfg.kp_1ps2 * (s - s_star) - cfg.kd_1ps * s_dot
+    # PD written as a velocity loop, s̈ = kd (ṡ_ref - ṡ) with ṡ_ref = -(kp / kd)(s - s*): the same law
+    # while ṡ_ref is small, and a far target is approached at max_speed_mps instead of flat out.
+    if cfg.kd_1ps > 0.0:
+        s_dot_ref = -(cfg.kp_1ps2 / cfg.kd_1ps) * (s - s_star)
+        cap = cfg.max_speed_mps / Z
+        n_ref = float(np.linalg.norm(s_dot_ref))
+        if n_ref > cap:
+            s_dot_ref *= cap / n_ref
+        s_ddot = cfg.kd_1ps * (s_dot_ref - s_dot)
+    else:
+        s_ddot = -cfg.kp_1ps2 * (s - s_star)
     a = np.zeros(DIM)
     if cfg.jacobian == "full":
         nu_dot = np.linalg.pinv(L) @ s_ddot

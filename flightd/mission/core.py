@@ -182,6 +182,9 @@ POLICY_WEIGHTS: dict[MissionState, PolicyWeights] = {
 class MissionConfig:
     """Mission state machine parameters (profile section `mission`)."""
 
+    acquire_min_s: float = param(
+        0.0, "s", 0.0, 60.0, "ACQUIRE hovers at least this long, so every target in view gets confirmed first"
+    )
     acquire_timeout_s: float = param(
         20.0, "s", 1.0, 600.0, "ACQUIRE aborts when no confirmed target appears within this time"
     )
@@ -578,6 +581,8 @@ class MissionCore:
 
         if st is S.ACQUIRE:
             self._follow_measured(d)
+            if t - self._entered_t < c.acquire_min_s:
+                return f"targets settling ({c.acquire_min_s:g} s)", DistanceMode.OFF, 0.0, False
             if self._usable(inp) and d <= c.max_distance_m:
                 self._go(t, S.ALIGN, f"target found at {d:.2f} m")
                 self.distance_ref_m = self._clamp_ref(d)  # start the ramp where the tip is: no jump

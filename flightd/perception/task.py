@@ -19,7 +19,7 @@ from typing import Any
 from flightd.bus import Bus
 from flightd.log import get_logger
 from flightd.msgs import CameraFrame, Detections, Detections3D, ServoState, ToFFrame, WallPlane
-from flightd.perception.depth import DepthConfig, DepthFusion, DepthLookup, NormalEstimation, PlaneDepth
+from flightd.perception.depth import DepthConfig, DepthFusion, DepthLookup, NormalEstimation
 from flightd.perception.detector import DetectorConfig, MeteredDetector
 
 log = get_logger("flightd.perception")
@@ -37,9 +37,13 @@ class PerceptionTask:
         depth_config: DepthConfig,
         default_arm_angle_rad: float = 0.0,
         detector_config: DetectorConfig | None = None,
+        wall: NormalEstimation | None = None,
     ) -> None:
         self.detector = detector
         self.depth = depth
+        # The wall plane for the mission (normal keeping, distance): with full fusion as the depth
+        # source, a plane fit runs on the same ToF frame besides it.
+        self.wall = wall
         # What the running objects were built from; retune() compares against these.
         self._detector_config = detector_config or DetectorConfig()
         self._depth_config = depth_config
@@ -126,15 +130,19 @@ class PerceptionTask:
 
     def _publish_depth(self, result: Any) -> None:
         self.depth_frames += 1
-        self.lookup.push(result)
-        if isinstance(result, PlaneDepth):
-            self.t_plane.publish(result.plane)
+        depth, plane = result
+        self.lookup.push(depth)
+        if plane is not None:
+            self.t_plane.publish(plane)
 
-    def _depth_of(self, tof: ToFFrame, angle: float) -> Any:
+    def _depth_of(self, tof: ToFFrame, angle: float) -> tuple[Any, WallPlane | None]:
         depth = self.depth  # one read per frame: retune() swaps whole objects between frames
         if isinstance(depth, DepthFusion):
-            return depth.fuse(tof, angle)
-        return depth.estimate(tof, angle)
+            fused = depth.fuse(tof, angle)
+            wall = self.wall.estimate(tof, angle).plane if self.wall is not None else None
+            return fused, wall
+        est = depth.estimate(tof, angle)
+        return est, est.plane
 
     def retune(self, detector: DetectorConfig, depth: DepthConfig) -> None:
         """Live tuning (operator PARAM_SET): new detector and depth objects are built here first, and
@@ -155,6 +163,8 @@ class PerceptionTask:
             self.detector.swap_core(new_core)
         if new_depth is not None:
             self.depth = new_depth
+        if self.wall is not None and depth.plane != self._depth_config.plane:
+            self.wall = NormalEstimation(depth.plane, self.wall.camera, self.wall.extrinsics)
         self._detector_config, self._depth_config = detector, depth
         log.info("perception retuned", detector=new_core is not None, depth=new_depth is not None)
 

@@ -37,7 +37,8 @@ from flightd.sim.sensors import SensorStreamer
 
 log = get_logger("flightd.sim.server")
 
-MAX_BATCH_STEPS = 100  # steps run back to back before the sockets are served again
+MAX_BATCH_STEPS = 100  # steps run back to back before the sockets are served again (--speed 0)
+MAX_CATCHUP_STEPS = 4  # when paced: at most 20 ms of physics (at 200 Hz) between two socket reads
 LAG_WARN_S = 0.5  # wall seconds behind schedule before "cannot keep up" is logged (once)
 TRUTH_PERIOD_US = 50_000  # truth log at 20 Hz of sim time
 TRUTH_FLUSH_EVERY = 20  # lines between flushes (1 s of sim time)
@@ -61,6 +62,7 @@ class SimReport:
     busy_s: float  # wall time spent stepping, building and sending
     max_lag_s: float  # worst wall-clock lateness of a step
     fell_behind: bool
+    slowed_s: float = 0.0  # wall time the sim ran slower than requested (real-time factor < 1)
 
     @property
     def steps_per_s(self) -> float:
@@ -82,6 +84,7 @@ class SimReport:
             "capacity_steps_per_s": round(self.capacity_steps_per_s, 1),
             "max_lag_s": round(self.max_lag_s, 4),
             "fell_behind": self.fell_behind,
+            "slowed_s": round(self.slowed_s, 3),
         }
 
 
@@ -181,6 +184,7 @@ class SimServer:
         done = 0
         busy_s = 0.0
         max_lag_s = 0.0
+        slowed_s = 0.0
         warned = False
         if self.truth_log is not None and self._truth_lines == 0:
             self._truth_next_us = self.ap.t_us
@@ -199,7 +203,13 @@ class SimServer:
                         behind_s=round(lag_s, 3),
                         sim_s=round(self.ap.t_s, 3),
                     )
-                n = min(max(due, 0), MAX_BATCH_STEPS)
+                n = min(max(due, 0), MAX_CATCHUP_STEPS)
+                if due > n:
+                    # Behind: run slower than real time (as a SITL's real-time factor < 1) rather
+                    # than race through steps with the sockets unread: a burst would fly the
+                    # vehicle open loop on a stale setpoint.
+                    t0 += (due - n) * wall_per_step_s
+                    slowed_s += (due - n) * wall_per_step_s
             else:
                 n = MAX_BATCH_STEPS
             b0 = time.perf_counter()
@@ -217,4 +227,4 @@ class SimServer:
         wall_s = time.monotonic() - t0
         if self.truth_log is not None:
             self.truth_log.flush()
-        return SimReport(done, self.ap.t_s, wall_s, busy_s, max_lag_s, warned)
+        return SimReport(done, self.ap.t_s, wall_s, busy_s, max_lag_s, warned, slowed_s)

@@ -198,6 +198,18 @@ class TrackerConfig:
     pose_history_s: float = param(
         1.0, "s", 0.05, 10.0, "odometry kept to align late detections; older detections are dropped"
     )
+    selection: str = param(
+        "first_confirmed",
+        doc="which confirmed track to follow without an operator choice: the first confirmed, or the "
+        "one nearest the aim direction (with aim_hysteresis_rad): what the vehicle is pointed at",
+        choices=("first_confirmed", "nearest_aim"),
+    )
+    aim_cam: tuple[float, float, float] = param(
+        (0.0, 0.0, 1.0), "", -1.0, 1.0, "nearest_aim: aim direction in the camera frame (e.g. the tip's ray)"
+    )
+    aim_hysteresis_rad: float = param(
+        0.05, "rad", 0.0, 3.2, "nearest_aim: another track must be this much nearer the aim to take over"
+    )
 
     def validate(self) -> None:
         """Field ranges and choices (as the profile loader checks them), then the cross checks."""
@@ -484,6 +496,7 @@ class TargetTracker:
         self._tracks: dict[int, _Track] = {}
         self._next_id = 1
         self._operator_id: int | None = None
+        self._auto_id: int | None = None  # nearest_aim's sticky choice
         self._ever_found = False
         self._cand_t: deque[float] = deque()
         self._cand_p: deque[FloatArray] = deque()
@@ -855,6 +868,27 @@ class TargetTracker:
         confirmed = [tr for tr in self._tracks.values() if tr.confirmed_t_s is not None]
         if not confirmed:
             return None
+        if self.cfg.selection == "nearest_aim":
+            auto = self._tracks.get(self._auto_id) if self._auto_id is not None else None
+            if auto is not None and auto.confirmed_t_s is None:
+                auto = None
+            pose = self._poses.at(self._t_s)
+            if pose is not None and self._T_cam_body is not None:
+                aim = np.asarray(self.cfg.aim_cam, dtype=np.float64)
+                aim = aim / max(float(np.linalg.norm(aim)), 1e-9)
+
+                def off_aim(tr: _Track) -> float:
+                    p = self._p_cam(tr, pose)
+                    return float(np.arccos(np.clip(p @ aim / max(float(np.linalg.norm(p)), 1e-9), -1.0, 1.0)))
+
+                best = min(confirmed, key=lambda tr: (off_aim(tr), tr.track_id))
+                # Hysteresis: the current choice keeps the target unless another is clearly nearer.
+                if auto is None or off_aim(best) < off_aim(auto) - self.cfg.aim_hysteresis_rad:
+                    self._auto_id = best.track_id
+                    return best
+                return auto
+            if auto is not None:
+                return auto
         return min(confirmed, key=lambda tr: (tr.confirmed_t_s, tr.track_id))
 
     def _state(self, sel: _Track | None) -> TargetState:

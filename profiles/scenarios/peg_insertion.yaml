@@ -7,7 +7,12 @@ seed: 0
 wind:
   gust_std_mps: 0.3              # drafts near a wall: ~0.075 m/s^2 of gust acceleration through drag
   gust_tau_s: 2.0
+sensors:
+  camera_rate_hz: 15.0           # 15 Hz rendering keeps sim + daemon real-time on a 2-core machine
+  tof_rate_hz: 15.0
 scene:
+  camera:
+    render_scale: 0.5            # render at half resolution, upsampled before noise (fast path)
   targets:
     - rim_width_m: 0.001
       rim_albedo: 0.35
