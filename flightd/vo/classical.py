@@ -68,6 +68,9 @@ class ClassicalConfig:
     max_translation_m: float = 0.5  # per frame; larger is a failure at drone speeds and 30 fps
     max_rotation_rad: float = 0.6  # per frame (34 deg)
     pixel_sigma_floor_px: float = 0.05  # covariance never claims better than this image noise
+    # σ²(JᵀJ)⁻¹ treats X_prev as exact; the depth error of X_prev (mm quantisation, sensor noise)
+    # adds about as much again per axis. Calibrated on rendered sequences (translation NEES ≈ 4 unscaled).
+    covariance_scale: float = 4.0
 
 
 def rotvec_from_matrix(R: F64) -> F64:
@@ -291,7 +294,7 @@ class ClassicalOdometry:
         JtJ = J.T @ J
         if not np.all(np.isfinite(JtJ)) or np.linalg.cond(JtJ) > 1e12:
             return failed_pose("degenerate geometry: reprojection Jacobian is singular", n_in)
-        cov_rt = sigma2 * np.linalg.inv(JtJ)
+        cov_rt = c.covariance_scale * sigma2 * np.linalg.inv(JtJ)
         cov = _cov_prev_curr(rvec.reshape(3), tvec.reshape(3), cov_rt)
         rms = float(np.sqrt(float(res @ res) / max(len(xi), 1)))
         return RelativePose(
