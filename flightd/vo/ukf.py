@@ -378,6 +378,13 @@ class VisualInertialUkf:
         self.clone()
         return ok
 
+    def skip_relative(self) -> F64:
+        """No odometry for this frame: the IMU-only camera motion since the clone, then re-clone."""
+        self._require()
+        self.last_T_prev_curr = self._relative_estimate()
+        self.clone()
+        return self.last_T_prev_curr
+
     def _relative_estimate(self) -> F64:
         """Fused camera motion between the clone and now (both posteriors after the update)."""
         x = self._ukf.x
