@@ -30,7 +30,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter, unscented_transform
 from numpy.typing import NDArray
 
 __all__ = [
@@ -95,6 +95,49 @@ def log_so3(R: F64) -> F64:
     if axis @ np.array([wx, wy, wz]) < 0.0:
         axis = -axis
     return axis / np.linalg.norm(axis) * ang
+
+
+def exp_so3_batch(rv: F64) -> F64:
+    """(N,3) rotation vectors -> (N,3,3) matrices (vectorised Rodrigues)."""
+    a2 = np.einsum("ni,ni->n", rv, rv)
+    small = a2 < 1e-16
+    a = np.sqrt(np.where(small, 1.0, a2))
+    A = np.where(small, 1.0, np.sin(a) / a)
+    B = np.where(small, 0.5, (1.0 - np.cos(a)) / np.where(small, 1.0, a2))
+    K = np.zeros((len(rv), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -rv[:, 2], rv[:, 1], -rv[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = rv[:, 2], -rv[:, 1], rv[:, 0]
+    return np.eye(3) + A[:, None, None] * K + B[:, None, None] * (K @ K)
+
+
+def log_so3_batch(R: F64) -> F64:
+    """(N,3,3) -> (N,3) rotation vectors; angles beyond pi/2 go through the scalar ``log_so3``."""
+    w = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.linalg.norm(w, axis=1)
+    c = np.clip(0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0), -1.0, 1.0)
+    k = np.where(s < 1e-12, 1.0, np.arctan2(s, c) / np.where(s < 1e-12, 1.0, s))
+    out = w * k[:, None]
+    for i in np.flatnonzero(c <= 0.0):
+        out[i] = log_so3(R[i])
+    return out
+
+
+class _BatchUkf(UnscentedKalmanFilter):  # type: ignore[misc]
+    """filterpy's UKF with the process model applied to all sigma points at once.
+
+    ``predict`` draws the sigma points, propagates them through ``fx_batch`` (one vectorised call
+    instead of 2n+1 Python calls: the filter runs at the IMU rate) and forms the prior with
+    filterpy's ``unscented_transform``. It skips filterpy's redraw of the sigma points after the
+    prediction: the owner redraws them before every update anyway.
+    """
+
+    fx_batch: object = None
+
+    def predict(self, dt: float | None = None, UT: object = None, fx: object = None, **fx_args: object) -> None:
+        dt = self._dt if dt is None else dt
+        sigmas = self.points_fn.sigma_points(self.x, self.P)
+        self.sigmas_f = self.fx_batch(sigmas, dt, **fx_args)  # type: ignore[operator]
+        self.x, self.P = unscented_transform(self.sigmas_f, self.Wm, self.Wc, self.Q)
 
 
 def _quat_from_matrix(R: F64) -> F64:
@@ -185,7 +228,8 @@ class VisualInertialUkf:
         # alpha = 1, kappa = 0: all mean weights >= 0 (W0 = 0), so the predicted P stays PSD; the
         # spread sqrt(21) σ stays well inside the rotation-vector chart for attitude σ of a few degrees.
         points = MerweScaledSigmaPoints(DIM_X, alpha=alpha, beta=beta, kappa=kappa, sqrt_method=_robust_sqrt)
-        self._ukf = UnscentedKalmanFilter(DIM_X, 6, 0.005, self._hx_abs, self._fx, points)
+        self._ukf = _BatchUkf(DIM_X, 6, 0.005, self._hx_abs, self._fx, points)
+        self._ukf.fx_batch = self._fx_batch
         self._R_nom = np.eye(3)  # nominal R_world_body
         self._R_clone = np.eye(3)
         self._q_cache: tuple[float, F64] | None = None
@@ -253,6 +297,17 @@ class VisualInertialUkf:
         out[_V] = x[_V] + a_w * dt
         R_next = R @ exp_so3((gyro - x[_BG]) * dt)
         out[_TH] = log_so3(R_nom_next.T @ R_next)  # δθ' w.r.t. the propagated nominal
+        return out
+
+    def _fx_batch(self, X: F64, dt: float, gyro: F64, accel: F64, R_nom_next: F64) -> F64:
+        """``_fx`` on all sigma points (rows of X) at once."""
+        R = self._R_nom @ exp_so3_batch(X[:, _TH])
+        a_w = np.einsum("nij,nj->ni", R, accel - X[:, _BA]) + GRAVITY_NED_MPS2
+        out = X.copy()
+        out[:, _P] = X[:, _P] + X[:, _V] * dt + 0.5 * a_w * dt * dt
+        out[:, _V] = X[:, _V] + a_w * dt
+        R_next = R @ exp_so3_batch((gyro - X[:, _BG]) * dt)
+        out[:, _TH] = log_so3_batch(R_nom_next.T @ R_next)
         return out
 
     def _Q(self, dt: float) -> F64:
