@@ -67,6 +67,7 @@ class EvalConfig:
     fps: float = 30.0
     imu_rate_hz: float = 200.0
     intrinsics: Intrinsics = SEVEN_SCENES
+    room_size_m: tuple[float, float, float] = (8.0, 6.0, 3.0)
     seed: int = 0  # trajectories and IMU noise
     depth_sigma_mm_at_1m: float = 1.5
     depth_invalid_fraction: float = 0.02
@@ -154,7 +155,7 @@ def evaluate_sequences(
         classical = ClassicalOdometry()  # the UKF needs odometry even when the row is not asked for
     noise = DepthNoise(seed=cfg.seed, sigma_mm_at_1m=cfg.depth_sigma_mm_at_1m, invalid_fraction=cfg.depth_invalid_fraction)
     for s in range(cfg.n_sequences):
-        scene = RoomScene(EVAL_ROOM_SEED0 + s)
+        scene = RoomScene(EVAL_ROOM_SEED0 + s, size_m=cfg.room_size_m)
         rng = np.random.default_rng([cfg.seed, s])
         poses = random_trajectory(rng, cfg.n_frames, cfg.fps, scene=scene)
         for est in estimators.values():
@@ -295,7 +296,7 @@ def progress_total(cfg: EvalConfig) -> int:
         from flightd.vo.flightsim import PathReference, square_path
 
         f = cfg.flight
-        ref = PathReference(square_path(f.center_ne_m, f.side_m, f.altitude_m), f.speed_mps, f.ref_accel_mps2)
+        ref = PathReference(square_path(f.center_ne_m, f.side_m, f.altitude_m), f.speed_mps, f.ref_accel_mps2, f.hold_s)
         n += int(ref.duration_s * f.fps)
     return n
 

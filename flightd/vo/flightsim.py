@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from flightd.vo.classical import ClassicalOdometry
 from flightd.vo.dataset import SEVEN_SCENES, Intrinsics, RgbdFrame
-from flightd.vo.synth import RoomScene, T_body_cam_forward
+from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward
 from flightd.vo.ukf import GRAVITY_NED_MPS2, ImuNoise, VisualInertialUkf, log_so3
 
 __all__ = ["FlightConfig", "FlightResult", "PathReference", "fly_path", "path_deviation_m", "square_path"]
@@ -125,6 +125,7 @@ class FlightConfig:
     center_ne_m: tuple[float, float] = (4.0, 3.0)  # centre of the default 8 x 6 m room
     speed_mps: float = 0.5
     ref_accel_mps2: float = 0.5
+    hold_s: float = 1.0  # hover before the first and after the last waypoint
     yaw_rad: float = math.pi / 2  # face east: the long wall 2-4 m away fills the view
     fps: float = 30.0
     imu_rate_hz: float = 200.0
@@ -140,6 +141,9 @@ class FlightConfig:
     imu_noise: ImuNoise = field(default_factory=ImuNoise)
     intrinsics: Intrinsics = SEVEN_SCENES
     scene_seed: int = 7
+    room_size_m: tuple[float, float, float] = (8.0, 6.0, 3.0)
+    depth_sigma_mm_at_1m: float = 1.5  # Kinect-like depth noise, as in the evaluation sequences
+    depth_invalid_fraction: float = 0.02
     seed: int = 0
 
 
@@ -170,10 +174,15 @@ def fly_path(
     """Fly ``square_path`` on the UKF estimate; deviation of the TRUE position from the path."""
     cfg = cfg or FlightConfig()
     rng = np.random.default_rng(cfg.seed)
-    scene = scene or RoomScene(cfg.scene_seed, n_pillars=0)
+    scene = scene or RoomScene(cfg.scene_seed, size_m=cfg.room_size_m, n_pillars=0)
     wps = square_path(cfg.center_ne_m, cfg.side_m, cfg.altitude_m)
-    ref = PathReference(wps, cfg.speed_mps, cfg.ref_accel_mps2)
+    along = [a + (b - a) * u for a, b in itertools.pairwise(wps) for u in np.linspace(0.0, 1.0, 21)]
+    clearance_m = min(scene.clearance_m(q) for q in along)
+    if clearance_m < 0.3:
+        raise ValueError(f"fly_path: the path passes {clearance_m:.2f} m from a wall or obstacle (need 0.3 m)")
+    ref = PathReference(wps, cfg.speed_mps, cfg.ref_accel_mps2, cfg.hold_s)
     T_bc = T_body_cam_forward()
+    depth_noise = DepthNoise(cfg.seed, cfg.depth_sigma_mm_at_1m, cfg.depth_invalid_fraction)
     dt = 1.0 / cfg.imu_rate_hz
     n_steps = math.ceil(ref.duration_s / dt)
     sg = cfg.imu_noise.gyro_radps_sqrthz * math.sqrt(cfg.imu_rate_hz)
@@ -200,7 +209,7 @@ def fly_path(
         T_wb = np.eye(4)
         T_wb[:3, :3], T_wb[:3, 3] = R, p
         T_wc = T_wb @ T_bc
-        color, depth = scene.render(T_wc, cfg.intrinsics)
+        color, depth = scene.render(T_wc, cfg.intrinsics, depth_noise=depth_noise, noise_key=k)
         return RgbdFrame(k, color, depth, T_wc)
 
     frame_step = cfg.imu_rate_hz / cfg.fps
