@@ -147,6 +147,8 @@ def evaluate_sequences(
 ) -> dict[str, dict[str, Any]]:
     """Run every estimator (and the UKF on the classical output) over the held-out sequences."""
     want_ukf = "ukf" in cfg.estimators
+    if cfg.n_frames < (4 if want_ukf else 2):
+        raise ValueError(f"n_frames must be >= {4 if want_ukf else 2} (the IMU spline needs 4), is {cfg.n_frames}")
     accs = {name: _Acc() for name in estimators}
     if want_ukf:
         accs["ukf"] = _Acc()
