@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import cv2
 import numpy as np
@@ -134,6 +135,8 @@ class RoomScene:
     """An axis-aligned textured room with a few obstacle boxes, rendered by ray casting.
 
     Everything (obstacle layout, textures) is a function of `seed` and the parameters only.
+    Obstacles keep 1 m from the walls and from each other; those that find no such spot are left
+    out and counted in `boxes_not_placed`.
     """
 
     def __init__(
@@ -154,6 +157,7 @@ class RoomScene:
         self.room_min_m = np.array([0.0, 0.0, -self.size_m[2]])
         self.room_max_m = np.array([self.size_m[0], self.size_m[1], 0.0])
         rng = np.random.default_rng([seed, 1])
+        self.boxes_not_placed = 0  # requested obstacles that found no free spot (small rooms)
         self.boxes: tuple[Box, ...] = tuple(boxes) if boxes is not None else self._place_boxes(rng, n_crates, n_pillars)
         self._faces: list[_Face] = []
         self._build_faces()
@@ -180,12 +184,16 @@ class RoomScene:
             for _ in range(200):
                 sx, sy = rng.uniform(0.25, 0.45, 2) if pillar else rng.uniform(0.4, 1.2, 2)
                 h = H if pillar else float(rng.uniform(0.4, 1.2))
+                if Lx - clearance_m - sx <= clearance_m or Ly - clearance_m - sy <= clearance_m:
+                    continue  # does not fit with clearance in this room
                 x0 = rng.uniform(clearance_m, Lx - clearance_m - sx)
                 y0 = rng.uniform(clearance_m, Ly - clearance_m - sy)
                 cand = Box((float(x0), float(y0), -h), (float(x0 + sx), float(y0 + sy), 0.0))
                 if all(_boxes_apart(cand, b, clearance_m) for b in out):
                     out.append(cand)
                     break
+            else:
+                self.boxes_not_placed += 1
         return tuple(out)
 
     def _build_faces(self) -> None:
@@ -296,7 +304,7 @@ class RoomScene:
         face = np.zeros(d.shape[1], np.int16)
         for a in range(3):
             pos = d[a] > 0
-            t_a = (np.where(pos, np.float32(hi[a] - o[a]), np.float32(lo[a] - o[a])) * inv[a]).astype(np.float32)
+            t_a = (np.where(pos, np.float32(hi[a] - o[a]), np.float32(lo[a] - o[a])) * inv[a]).astype(np.float32, copy=False)
             closer = t_a < t
             t = np.where(closer, t_a, t)
             face = np.where(closer, (2 * a + pos).astype(np.int16), face)
@@ -329,13 +337,13 @@ class RoomScene:
                 valid &= rng.random(depth_m.shape, np.float32) >= depth_noise.invalid_fraction
         else:
             depth_mm_f = depth_m * np.float32(1000.0)
-        valid &= depth_mm_f < DEPTH_INVALID_MM - 0.5
-        depth_mm = np.full((H, W), DEPTH_INVALID_MM, np.uint16)
-        np.rint(depth_mm_f, out=depth_mm_f, where=valid)
-        depth_mm[valid] = depth_mm_f[valid].astype(np.uint16)
-        if not valid.all():
-            color[~np.isfinite(depth_m)] = 0
-        return color, depth_mm
+        # Codes 1..65534 only: 0 and 65535 mean invalid in 7-Scenes.
+        valid &= (depth_mm_f >= 0.5) & (depth_mm_f < DEPTH_INVALID_MM - 0.5)
+        depth_mm = np.where(valid, np.rint(depth_mm_f), np.float32(DEPTH_INVALID_MM)).astype(np.uint16)
+        no_hit = ~np.isfinite(depth_m)
+        if no_hit.any():
+            color[no_hit] = 0
+        return cast(NDArray[np.uint8], color), depth_mm
 
     def _hit_box(
         self, b: Box, face0: int, T: F64, intr: Intrinsics, o: F64, d: F32, inv: F32, t: F32, face: NDArray[np.int16]
@@ -350,8 +358,8 @@ class RoomScene:
         t_far = np.full(ds.shape[1], np.inf, np.float32)
         f = np.zeros(ds.shape[1], np.int16)
         for a in range(3):
-            t1 = (np.float32(b.min_m[a] - o[a]) * invs[a]).astype(np.float32)
-            t2 = (np.float32(b.max_m[a] - o[a]) * invs[a]).astype(np.float32)
+            t1 = (np.float32(b.min_m[a] - o[a]) * invs[a]).astype(np.float32, copy=False)
+            t2 = (np.float32(b.max_m[a] - o[a]) * invs[a]).astype(np.float32, copy=False)
             neg = ds[a] < 0
             tn = np.where(neg, t2, t1)  # entering slab: the min face if moving +, the max face if moving -
             tf = np.where(neg, t1, t2)
@@ -400,18 +408,23 @@ def _make_texture(rng: np.random.Generator, width_px: int, height_px: int, p: Te
     """One face's RGB texture: coloured value noise plus anti-aliased rectangles, discs and lines."""
     texel = p.texel_m
     base = rng.uniform(0.3, 0.7, 3)
-    img = np.empty((height_px, width_px, 3), np.float32)
-    img[:] = base
     weights = np.linspace(1.0, 0.5, len(p.noise_cells_m))
     weights *= p.noise_amplitude / weights.sum()
+    # Sum the octaves on the finest octave's lattice (1/cell^2 of the texels), then upsample once:
+    # the full-resolution work is a single uint8 resize.
+    fine_px = max(2.0, min(p.noise_cells_m) / texel)
+    fw, fh = math.ceil(width_px / fine_px) + 2, math.ceil(height_px / fine_px) + 2
+    acc = np.empty((fh, fw, 3), np.float32)
+    acc[:] = base
     for cell_m, w in zip(p.noise_cells_m, weights, strict=True):
-        cell_px = max(2.0, cell_m / texel)
-        gw, gh = math.ceil(width_px / cell_px) + 2, math.ceil(height_px / cell_px) + 2
+        ratio = max(1.0, max(2.0, cell_m / texel) / fine_px)  # lattice spacing in fine cells
+        gw, gh = math.ceil(fw / ratio) + 2, math.ceil(fh / ratio) + 2
         grid = rng.uniform(-1.0, 1.0, (gh, gw, 3)).astype(np.float32)
-        # Upsample the lattice; crop so the lattice spacing is cell_px texels exactly.
-        big = cv2.resize(grid, (round(gw * cell_px), round(gh * cell_px)), interpolation=cv2.INTER_CUBIC)
-        img += w * big[:height_px, :width_px]
-    canvas = np.clip(img * 255.0, 0, 255).astype(np.uint8)
+        big = cv2.resize(grid, (round(gw * ratio), round(gh * ratio)), interpolation=cv2.INTER_CUBIC)
+        acc += w * big[:fh, :fw]
+    lattice = np.clip(acc * 255.0, 0, 255).astype(np.uint8)
+    full = cv2.resize(lattice, (round(fw * fine_px), round(fh * fine_px)), interpolation=cv2.INTER_CUBIC)
+    canvas = np.ascontiguousarray(full[:height_px, :width_px])
 
     area_m2 = width_px * height_px * texel * texel
     n_shapes = rng.poisson(p.shapes_per_m2 * area_m2)
@@ -545,7 +558,7 @@ def _try_random_flight(
     yaw_rate = rng.uniform(yr_lo, yr_hi)
     a_ou = np.zeros(3)
     a_filt = np.zeros(3)
-    k_rep = 4.0  # m/s^2 of push at the margin
+    k_rep = 1.5  # m/s^2 of push at the margin (times the approach-speed factor)
     k_speed = 1.0  # 1/s, pull of |v| to the target speed
     c_decay = math.exp(-dt / tau)
     c_noise = sigma * math.sqrt(1.0 - c_decay * c_decay)
@@ -566,7 +579,7 @@ def _try_random_flight(
         speed = float(np.linalg.norm(v))
         if speed > 1e-6:
             a += k_speed * (speed_target - speed) * v / speed
-        brake_m = max(0.5, vmax * vmax / (2.0 * k_rep))  # repulsion starts this far outside the margin
+        brake_m = max(0.7, vmax * vmax / k_rep)  # repulsion starts twice the braking distance outside the margin
         for axis in range(3):
             for sign, dist in ((1.0, p[axis] - bounds.lo_m[axis]), (-1.0, bounds.hi_m[axis] - p[axis])):
                 gap = dist - margin_m
@@ -578,7 +591,7 @@ def _try_random_flight(
             if gap < brake_m:
                 v_in = max(0.0, -float(normal @ v))
                 a += normal * k_rep * (1.0 - max(gap, 0.0) / brake_m) * (1.0 + 2.0 * v_in)
-        a_filt += (a - a_filt) * min(1.0, dt / 0.2)  # attitude follows the command with ~0.2 s lag
+        a_filt += (a - a_filt) * min(1.0, dt / 0.3)  # attitude follows the command with ~0.3 s lag
         v = v + a * dt
         speed = float(np.linalg.norm(v))
         if speed > vmax:
