@@ -26,6 +26,7 @@ plain MatMul / Sigmoid / Tanh and its state is two explicit graph inputs (h_in, 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 
 import torch
@@ -243,16 +244,19 @@ def export_onnx(model: VoNet, path: str, opset: int = 17) -> None:
     h, c = model.init_state(1)
     # TorchScript-based exporter (dynamo=False): produces a plain single-file graph of standard ops
     # that onnxruntime runs without extra functions; the model has no data-dependent control flow.
-    torch.onnx.export(
-        model,
-        (x, h, c),
-        path,
-        dynamo=False,
-        opset_version=opset,
-        input_names=["x", "h_in", "c_in"],
-        output_names=["t_m", "q_wxyz", "h_out", "c_out"],
-        do_constant_folding=True,
-    )
+    with warnings.catch_warnings():
+        # the legacy exporter's deprecation notice and tracer notes about constant shapes (static here)
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            model,
+            (x, h, c),
+            path,
+            dynamo=False,
+            opset_version=opset,
+            input_names=["x", "h_in", "c_in"],
+            output_names=["t_m", "q_wxyz", "h_out", "c_out"],
+            do_constant_folding=True,
+        )
 
 
 def count_params(model: nn.Module) -> int:
