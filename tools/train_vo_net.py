@@ -1,0 +1,361 @@
+"""Train the learned odometry networks (flightd/models/vo_net*.onnx) on rendered RGBD sequences, CPU only.
+
+    nice -n 10 .venv/bin/python tools/train_vo_net.py --augment mbda+sliding   # -> vo_net.onnx + .json
+    nice -n 10 .venv/bin/python tools/train_vo_net.py --augment none           # -> vo_net_noaug.onnx + .json
+    .venv/bin/python tools/train_vo_net.py --steps 20 --out /tmp/x.onnx         # smoke run
+
+Data (deterministic from --data-seed; rendered once and cached as .npz under --cache-dir): training and
+validation sequences of `flightd.vo.synth.RoomScene` rooms (different room seeds for train and val)
+along `random_trajectory` camera paths, rendered at --render-width x 3/4 and encoded at the network's
+96 x 128 input with `flightd.vo.learned.preprocess_frame` (the function the runtime uses).
+
+Samples are index arrays into a sequence (k + 1 frames -> k pairs, label of each pair T_prev_curr =
+inv(T_world_prev) T_world_curr):
+- `--augment none`: consecutive frames, non-overlapping windows of --window frames (the raw data);
+- `--augment mbda+sliding`: `flightd.vo.augment.mbda` deletes random runs of frames from each
+  training sequence (paper III-A: fewer frames for the same path = higher speed, so consecutive
+  samples of a sub-sequence are 1-4 frames apart), and `sliding_windows` cuts the original and the
+  masked sequences into overlapping windows of 4-10 frames (paper Fig. 2). Each batch holds windows
+  of one length (the LSTM unroll), drawn with probability proportional to how many there are.
+Both arms get the same number of optimisation steps and batch size, so they differ only in data.
+
+Network and loss: tools/vo_net.py (VbPET-style: residual CNN, ACMix, SPP 4/2/1, LSTM, FC), loss
+||t - t*|| + beta ||q - q*|| with beta = 3 (see `vo_net.pose_loss`; the paper gives no loss).
+Optimiser: Adam, the paper's schedule shape (linear warm-up, then halving) compressed to --steps:
+lr from lr/30 to --lr over the first 5 % of steps, halved at 40, 60, 80 % of them.
+
+Validation (held-out rooms): the exported ONNX through `flightd.vo.learned.LearnedOdometry`, LSTM
+state carried over each whole sequence exactly as in flight; per-pair |roll|, |pitch|, |yaw| (deg,
+Z-Y-X of the error rotation in the camera optical frame, `poses.angle_errors_deg`) and translation
+error (cm), on the native frame rate and on every second frame (2x speed). The sidecar stores those
+numbers and the per-axis RMS errors as a fixed diagonal covariance for `RelativePose`.
+
+Reproducible: --seed fixes torch and numpy; one thread; torch.use_deterministic_algorithms(True).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+_ROOT = Path(__file__).resolve().parents[1]
+if str(_ROOT) not in sys.path:
+    sys.path.insert(0, str(_ROOT))
+
+from flightd.vo import augment, synth  # noqa: E402
+from flightd.vo.dataset import SEVEN_SCENES, Intrinsics, RgbdFrame  # noqa: E402
+from flightd.vo.learned import (  # noqa: E402
+    MODEL_AUG_PATH,
+    MODEL_NOAUG_PATH,
+    SIDECAR_FORMAT,
+    LearnedOdometry,
+    PreprocessSpec,
+    preprocess_frame,
+)
+from flightd.vo.poses import angle_errors_deg, relative_pose, tq_from_pose  # noqa: E402
+from tools.vo_net import VoNet, VoNetConfig, count_params, export_onnx, pose_loss  # noqa: E402
+
+BETA = 3.0  # quaternion-distance weight in the loss (vo_net.pose_loss says why)
+WINDOW_RANGE = (4, 10)  # sliding-window lengths, frames (3-9 LSTM steps)
+
+
+@dataclass(frozen=True, slots=True)
+class RenderedSet:
+    """Rendered sequences: encoded frames S x N x 4 x H x W (float16), poses S x N x 4 x 4, raw images."""
+
+    x: np.ndarray
+    T_world_cam: np.ndarray
+    color: np.ndarray  # S x N x h x w x 3 uint8 (for validation through the runner)
+    depth_mm: np.ndarray  # S x N x h x w uint16
+    intrinsics: Intrinsics
+
+
+def render_set(
+    room_seeds: list[int], n_frames: int, fps: float, intr: Intrinsics, traj_seed: int, cache: Path
+) -> RenderedSet:
+    """Render (or load from `cache`) one sequence per room seed; deterministic from the arguments."""
+    if cache.is_file():
+        z = np.load(cache)
+        color, depth, poses = z["color"], z["depth_mm"], z["T_world_cam"]
+    else:
+        colors, depths, poses_l = [], [], []
+        for k, seed in enumerate(tqdm(room_seeds, desc=f"render {cache.name}", leave=False)):
+            rng = np.random.default_rng([traj_seed, k])
+            scene = synth.RoomScene(seed)
+            poses = synth.random_trajectory(rng, n_frames, fps)
+            frames = synth.render_sequence(scene, poses, intr)
+            colors.append(np.stack([f.color for f in frames]))
+            depths.append(np.stack([f.depth_mm for f in frames]))
+            poses_l.append(np.stack([f.T_world_cam for f in frames]))
+        color, depth, poses = np.stack(colors), np.stack(depths), np.stack(poses_l)
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(cache, color=color, depth_mm=depth, T_world_cam=poses)
+    spec = PreprocessSpec()
+    s, n = poses.shape[:2]
+    x = np.empty((s, n, 4, spec.height_px, spec.width_px), np.float16)
+    for i in range(s):
+        for j in range(n):
+            x[i, j] = preprocess_frame(color[i, j], depth[i, j], spec)
+    return RenderedSet(x, poses.astype(np.float64), color, depth, intr)
+
+
+def pair_labels(T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """t (K x 3, m) and q (K x 4, wxyz) of T_prev_curr for consecutive poses of a K+1 sequence."""
+    ts, qs = [], []
+    for a, b in zip(T_world_cam[:-1], T_world_cam[1:], strict=True):
+        t, q = tq_from_pose(relative_pose(a, b))
+        ts.append(t)
+        qs.append(q)
+    return np.asarray(ts, np.float32), np.asarray(qs, np.float32)
+
+
+def build_samples(
+    n_seq: int, n_frames: int, mode: str, window: int, rng: np.random.Generator
+) -> dict[int, list[tuple[int, np.ndarray]]]:
+    """(sequence, frame-index array) samples grouped by window length."""
+    groups: dict[int, list[tuple[int, np.ndarray]]] = {}
+
+    def add(s: int, idx: np.ndarray) -> None:
+        groups.setdefault(len(idx), []).append((s, np.asarray(idx, np.int64)))
+
+    for s in range(n_seq):
+        if mode == "none":
+            for start in range(0, n_frames - window + 1, window - 1):
+                add(s, np.arange(start, start + window))
+            continue
+        bases = [np.arange(n_frames), *augment.mbda(n_frames, rng)]
+        for base in bases:
+            for w in augment.sliding_windows(len(base), window_range=WINDOW_RANGE, stride=2, rng=rng):
+                add(s, base[np.asarray(w)])
+    return groups
+
+
+def lr_at(step: int, steps: int, lr: float) -> float:
+    warm = max(1, steps // 20)
+    if step < warm:
+        return lr / 30 + (lr - lr / 30) * step / warm
+    halvings = sum(step >= f * steps for f in (0.4, 0.6, 0.8))
+    return lr * 0.5**halvings
+
+
+def train(args: argparse.Namespace, data: RenderedSet) -> tuple[VoNet, dict[str, Any]]:
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    n_seq, n_frames = data.T_world_cam.shape[:2]
+    groups = build_samples(n_seq, n_frames, args.augment, args.window, rng)
+    lengths = sorted(groups)
+    weights = np.array([len(groups[k]) for k in lengths], np.float64)
+    weights /= weights.sum()
+    n_samples = sum(len(v) for v in groups.values())
+    n_pairs = sum((k - 1) * len(v) for k, v in groups.items())
+    print(f"{args.augment}: {n_samples} samples, {n_pairs} pairs, window lengths {lengths}")
+
+    # labels for every (sequence, i, j) pair used, computed on the fly from poses (cheap)
+    model = VoNet(VoNetConfig())
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    x_all = torch.from_numpy(data.x)  # float16, converted per batch
+    log_every = max(1, args.steps // 20)
+    hist: list[dict[str, float]] = []
+    run_l, run_t, run_q = 0.0, 0.0, 0.0
+    t0 = time.perf_counter()
+    model.train()
+    bar = tqdm(range(args.steps), desc=f"train {args.augment}", mininterval=5.0)
+    for step in bar:
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, args.steps, args.lr)
+        length = lengths[int(rng.choice(len(lengths), p=weights))]
+        pool = groups[length]
+        picks = rng.integers(0, len(pool), args.batch)
+        seqs = np.array([pool[i][0] for i in picks])
+        idx = np.stack([pool[i][1] for i in picks])  # B x length
+        frames = x_all[torch.from_numpy(seqs)[:, None], torch.from_numpy(idx)].float()  # B x L x 4 x H x W
+        T = data.T_world_cam[seqs[:, None], idx]  # B x L x 4 x 4
+        lab = [pair_labels(T[b]) for b in range(args.batch)]
+        t_true = torch.from_numpy(np.stack([a for a, _ in lab]))  # B x L-1 x 3
+        q_true = torch.from_numpy(np.stack([b for _, b in lab]))
+        h, c = model.init_state(args.batch)
+        loss = torch.zeros(())
+        lt_sum = torch.zeros(())
+        lq_sum = torch.zeros(())
+        for k in range(length - 1):
+            x = torch.cat([frames[:, k], frames[:, k + 1]], dim=1)
+            t_m, q, h, c = model(x, h, c)
+            lk, lt, lq = pose_loss(t_m, q, t_true[:, k], q_true[:, k], BETA)
+            loss = loss + lk
+            lt_sum = lt_sum + lt
+            lq_sum = lq_sum + lq
+        loss = loss / (length - 1)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        run_l += float(loss)
+        run_t += float(lt_sum) / (length - 1)
+        run_q += float(lq_sum) / (length - 1)
+        if (step + 1) % log_every == 0:
+            n = log_every
+            rec = {
+                "step": step + 1,
+                "loss": run_l / n,
+                "t_err_cm": 100 * run_t / n,
+                "rot_err_deg": math.degrees(2 * run_q / n),
+                "lr": lr_at(step, args.steps, args.lr),
+            }
+            hist.append(rec)
+            bar.set_postfix(loss=f"{rec['loss']:.4f}", t_cm=f"{rec['t_err_cm']:.2f}", r_deg=f"{rec['rot_err_deg']:.2f}")
+            run_l = run_t = run_q = 0.0
+    wall_s = time.perf_counter() - t0
+    epochs = args.steps * args.batch / n_samples
+    info = {"wall_s": wall_s, "epochs": epochs, "n_samples": n_samples, "n_pairs": n_pairs, "history": hist}
+    return model.eval(), info
+
+
+def _rotvec_err(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
+    """δθ with R_true = exp([δθ]x) R_est (RelativePose's covariance convention), radians."""
+    r, _ = cv2.Rodrigues(T_true[:3, :3] @ T_est[:3, :3].T)
+    return r.ravel()
+
+
+def evaluate(onnx_path: Path, data: RenderedSet, step: int) -> dict[str, Any]:
+    """Run the runner over each validation sequence (every `step`-th frame), LSTM state carried."""
+    odo = LearnedOdometry(onnx_path, intra_op_num_threads=1)
+    rpy, t_err, dt, dr, ms = [], [], [], [], []
+    s_n, n = data.T_world_cam.shape[:2]
+    for s in range(s_n):
+        odo.reset()
+        idx = range(0, n, step)
+        frames = [RgbdFrame(j, data.color[s, j], data.depth_mm[s, j], data.T_world_cam[s, j]) for j in idx]
+        for a, b in zip(frames[:-1], frames[1:], strict=True):
+            t0 = time.perf_counter()
+            rp = odo.estimate(a, b, data.intrinsics)
+            ms.append(1e3 * (time.perf_counter() - t0))
+            T_true = relative_pose(a.T_world_cam, b.T_world_cam)
+            rpy.append(angle_errors_deg(rp.T_prev_curr, T_true))
+            d = rp.T_prev_curr[:3, 3] - T_true[:3, 3]
+            dt.append(d)
+            t_err.append(float(np.linalg.norm(d)))
+            dr.append(_rotvec_err(rp.T_prev_curr, T_true))
+    rpy_a = np.asarray(rpy)
+    truth_t = [
+        float(np.linalg.norm(relative_pose(data.T_world_cam[s, j], data.T_world_cam[s, j + step])[:3, 3]))
+        for s in range(s_n)
+        for j in range(0, n - step, step)
+    ]
+    return {
+        "frame_step": step,
+        "pairs": len(t_err),
+        "roll_deg_mae": float(rpy_a[:, 0].mean()),
+        "pitch_deg_mae": float(rpy_a[:, 1].mean()),
+        "yaw_deg_mae": float(rpy_a[:, 2].mean()),
+        "t_err_cm_mean": 100 * float(np.mean(t_err)),
+        "t_err_cm_median": 100 * float(np.median(t_err)),
+        "t_true_cm_mean": 100 * float(np.mean(truth_t)),
+        "t_rms_m_xyz": np.sqrt(np.mean(np.square(dt), axis=0)).tolist(),
+        "rotvec_rms_rad_xyz": np.sqrt(np.mean(np.square(dr), axis=0)).tolist(),
+        "runner_ms_per_pair_median": float(np.median(ms)),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--augment", choices=("mbda+sliding", "none"), default="mbda+sliding")
+    ap.add_argument("--seed", type=int, default=0, help="torch / numpy seed for sampling and init")
+    ap.add_argument("--data-seed", type=int, default=0, help="seed of rooms and trajectories")
+    ap.add_argument("--train-seqs", type=int, default=12)
+    ap.add_argument("--val-seqs", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=200, help="frames per training sequence")
+    ap.add_argument("--val-frames", type=int, default=150)
+    ap.add_argument("--fps", type=float, default=30.0)
+    ap.add_argument("--render-width", type=int, default=160, help="render width, px (height = 3/4)")
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--window", type=int, default=7, help="window length, frames, for --augment none")
+    ap.add_argument("--lr", type=float, default=2e-3)
+    ap.add_argument("--cache-dir", type=Path, default=_ROOT / "out" / "vo_data")
+    ap.add_argument("--out", type=Path, default=None, help="ONNX path (default by --augment)")
+    args = ap.parse_args(argv)
+
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    out = args.out or (MODEL_AUG_PATH if args.augment != "none" else MODEL_NOAUG_PATH)
+    intr = SEVEN_SCENES.scaled(args.render_width / SEVEN_SCENES.width)
+    tag = f"seed{args.data_seed}_w{args.render_width}_fps{args.fps:g}"
+    t_r = time.perf_counter()
+    train_set = render_set(
+        [1000 + i for i in range(args.train_seqs)], args.frames, args.fps, intr, args.data_seed,
+        args.cache_dir / f"train_{tag}_{args.train_seqs}x{args.frames}.npz",
+    )
+    val_set = render_set(
+        [9000 + i for i in range(args.val_seqs)], args.val_frames, args.fps, intr, args.data_seed + 77,
+        args.cache_dir / f"val_{tag}_{args.val_seqs}x{args.val_frames}.npz",
+    )
+    print(f"data: train {train_set.x.shape[:2]}, val {val_set.x.shape[:2]} ({time.perf_counter() - t_r:.0f} s)")
+
+    model, info = train(args, train_set)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    export_onnx(model, str(out))
+    name = "learned" if args.augment != "none" else "learned_no_aug"
+    spec = PreprocessSpec()
+    meta: dict[str, Any] = {
+        "format": SIDECAR_FORMAT,
+        "name": name,
+        "hidden": model.cfg.hidden,
+        "preprocess": spec.to_dict(),
+        "frames": "T_prev_curr: pose of the current camera in the previous camera optical frame, m",
+        "intrinsics_norm": {
+            "fx_over_width": intr.fx / intr.width,
+            "fy_over_height": intr.fy / intr.height,
+            "cx_over_width": (intr.cx + 0.5) / intr.width,
+            "cy_over_height": (intr.cy + 0.5) / intr.height,
+        },
+        "net": model.cfg.to_dict(),
+        "params": count_params(model),
+        "train": {
+            "seed": args.seed,
+            "data_seed": args.data_seed,
+            "augment": args.augment,
+            "steps": args.steps,
+            "batch": args.batch,
+            "lr": args.lr,
+            "beta": BETA,
+            "epochs": round(info["epochs"], 2),
+            "samples": info["n_samples"],
+            "pairs": info["n_pairs"],
+            "train_seqs": args.train_seqs,
+            "frames": args.frames,
+            "fps": args.fps,
+            "render_wh": [intr.width, intr.height],
+            "wall_s": round(info["wall_s"], 1),
+            "final": info["history"][-1] if info["history"] else None,
+        },
+    }
+    out.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")  # evaluate() needs a sidecar
+    val = {f"step{k}": evaluate(out, val_set, k) for k in (1, 2)}
+    v1 = val["step1"]
+    meta["val"] = val
+    meta["covariance_6x6_diag"] = [float(v) ** 2 for v in (*v1["t_rms_m_xyz"], *v1["rotvec_rms_rad_xyz"])]
+    out.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB, {count_params(model)} params) + sidecar")
+    print(f"training wall time {info['wall_s']:.0f} s, {info['epochs']:.1f} epochs")
+    for k, v in val.items():
+        print(
+            f"val {k}: roll/pitch/yaw MAE {v['roll_deg_mae']:.3f} / {v['pitch_deg_mae']:.3f} / "
+            f"{v['yaw_deg_mae']:.3f} deg, translation err {v['t_err_cm_mean']:.2f} cm mean "
+            f"(true motion {v['t_true_cm_mean']:.2f} cm/pair), runner {v['runner_ms_per_pair_median']:.1f} ms/pair"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
