@@ -36,6 +36,7 @@ Reproducible: --seed fixes torch and numpy; one thread; torch.use_deterministic_
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -113,7 +114,7 @@ def render_set(
 def pair_labels(T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """t (K x 3, m) and q (K x 4, wxyz) of T_prev_curr for consecutive poses of a K+1 sequence."""
     ts, qs = [], []
-    for a, b in zip(T_world_cam[:-1], T_world_cam[1:], strict=True):
+    for a, b in itertools.pairwise(T_world_cam):
         t, q = tq_from_pose(relative_pose(a, b))
         ts.append(t)
         qs.append(q)
@@ -236,7 +237,7 @@ def evaluate(onnx_path: Path, data: RenderedSet, step: int) -> dict[str, Any]:
         odo.reset()
         idx = range(0, n, step)
         frames = [RgbdFrame(j, data.color[s, j], data.depth_mm[s, j], data.T_world_cam[s, j]) for j in idx]
-        for a, b in zip(frames[:-1], frames[1:], strict=True):
+        for a, b in itertools.pairwise(frames):
             t0 = time.perf_counter()
             rp = odo.estimate(a, b, data.intrinsics)
             ms.append(1e3 * (time.perf_counter() - t0))
