@@ -201,9 +201,9 @@ def train(args: argparse.Namespace, data: RenderedSet) -> tuple[VoNet, dict[str,
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         opt.step()
-        run_l += float(loss)
-        run_t += float(lt_sum) / (length - 1)
-        run_q += float(lq_sum) / (length - 1)
+        run_l += loss.item()
+        run_t += lt_sum.item() / (length - 1)
+        run_q += lq_sum.item() / (length - 1)
         if (step + 1) % log_every == 0:
             n = log_every
             rec = {
@@ -231,7 +231,7 @@ def _rotvec_err(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
 def evaluate(onnx_path: Path, data: RenderedSet, step: int) -> dict[str, Any]:
     """Run the runner over each validation sequence (every `step`-th frame), LSTM state carried."""
     odo = LearnedOdometry(onnx_path, intra_op_num_threads=1)
-    rpy, t_err, dt, dr, ms = [], [], [], [], []
+    rpy, rpy0, t_err, dt, dr, ms = [], [], [], [], [], []
     s_n, n = data.T_world_cam.shape[:2]
     for s in range(s_n):
         odo.reset()
@@ -243,11 +243,12 @@ def evaluate(onnx_path: Path, data: RenderedSet, step: int) -> dict[str, Any]:
             ms.append(1e3 * (time.perf_counter() - t0))
             T_true = relative_pose(a.T_world_cam, b.T_world_cam)
             rpy.append(angle_errors_deg(rp.T_prev_curr, T_true))
+            rpy0.append(angle_errors_deg(np.eye(4), T_true))  # "no motion" baseline
             d = rp.T_prev_curr[:3, 3] - T_true[:3, 3]
             dt.append(d)
             t_err.append(float(np.linalg.norm(d)))
             dr.append(_rotvec_err(rp.T_prev_curr, T_true))
-    rpy_a = np.asarray(rpy)
+    rpy_a, rpy0_a = np.asarray(rpy), np.asarray(rpy0)
     truth_t = [
         float(np.linalg.norm(relative_pose(data.T_world_cam[s, j], data.T_world_cam[s, j + step])[:3, 3]))
         for s in range(s_n)
@@ -259,6 +260,7 @@ def evaluate(onnx_path: Path, data: RenderedSet, step: int) -> dict[str, Any]:
         "roll_deg_mae": float(rpy_a[:, 0].mean()),
         "pitch_deg_mae": float(rpy_a[:, 1].mean()),
         "yaw_deg_mae": float(rpy_a[:, 2].mean()),
+        "identity_rpy_deg_mae": rpy0_a.mean(axis=0).tolist(),
         "t_err_cm_mean": 100 * float(np.mean(t_err)),
         "t_err_cm_median": 100 * float(np.median(t_err)),
         "t_true_cm_mean": 100 * float(np.mean(truth_t)),
@@ -353,7 +355,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"val {k}: roll/pitch/yaw MAE {v['roll_deg_mae']:.3f} / {v['pitch_deg_mae']:.3f} / "
             f"{v['yaw_deg_mae']:.3f} deg, translation err {v['t_err_cm_mean']:.2f} cm mean "
-            f"(true motion {v['t_true_cm_mean']:.2f} cm/pair), runner {v['runner_ms_per_pair_median']:.1f} ms/pair"
+            f"(no-motion baseline {v['t_true_cm_mean']:.2f} cm, "
+            f"{' / '.join(f'{a:.3f}' for a in v['identity_rpy_deg_mae'])} deg), runner {v['runner_ms_per_pair_median']:.1f} ms/pair"
         )
     return 0
 
