@@ -26,7 +26,8 @@ lr from lr/30 to --lr over the first 5 % of steps, halved at 40, 60, 80 % of the
 
 Validation (held-out rooms): the exported ONNX through `flightd.vo.learned.LearnedOdometry`, LSTM
 state carried over each whole sequence exactly as in flight; per-pair |roll|, |pitch|, |yaw| (deg,
-Z-Y-X of the error rotation in the camera optical frame, `poses.angle_errors_deg`) and translation
+Z-Y-X of the error rotation expressed in the drone body FRD frame of the forward camera mount,
+`poses.angle_errors_deg`, so yaw is the drone's heading) and translation
 error (cm), on the native frame rate and on every second frame (2x speed). The sidecar stores those
 numbers and the per-axis RMS errors as a fixed diagonal covariance for `RelativePose`.
 
@@ -69,46 +70,76 @@ from tools.vo_net import VoNet, VoNetConfig, count_params, export_onnx, pose_los
 
 BETA = 3.0  # quaternion-distance weight in the loss (vo_net.pose_loss says why)
 WINDOW_RANGE = (4, 10)  # sliding-window lengths, frames (3-9 LSTM steps)
+SLIDE_STRIDE = 3  # frames between window starts
+# MbDA: the paper masks sequences > 100 frames, 5-50 frames per round; ours are 100 frames long
+MBDA_MIN_LEN = 60
+MBDA_DELETE = (10, 30)
+MBDA_ROUNDS = 4
+WEIGHT_DECAY = 4e-4  # the paper's "attenuation" (Table I)
 
 
 @dataclass(frozen=True, slots=True)
 class RenderedSet:
-    """Rendered sequences: encoded frames S x N x 4 x H x W (float16), poses S x N x 4 x 4, raw images."""
+    """Rendered sequences: encoded frames S x N x 4 x H x W (float16), poses S x N x 4 x 4.
+
+    `frames` keeps the raw RgbdFrames (validation only: it runs them through the runner).
+    """
 
     x: np.ndarray
     T_world_cam: np.ndarray
-    color: np.ndarray  # S x N x h x w x 3 uint8 (for validation through the runner)
-    depth_mm: np.ndarray  # S x N x h x w uint16
+    frames: list[list[RgbdFrame]] | None
     intrinsics: Intrinsics
 
 
+# Kinect-like depth noise (sigma 1.5 mm at 1 m, growing with z^2) and 2 % dropouts in every frame
+DEPTH_SIGMA_MM_AT_1M = 1.5
+DEPTH_DROPOUT = 0.02
+
+
+def _render_seq(
+    room_seed: int, n_frames: int, fps: float, intr: Intrinsics, rng: np.random.Generator
+) -> list[RgbdFrame]:
+    # room size and clutter vary with the seed too (6 fixed-size rooms were memorised in a pilot)
+    rr = np.random.default_rng([room_seed, 99])
+    size_m = (float(rr.uniform(5.0, 10.0)), float(rr.uniform(4.0, 8.0)), float(rr.uniform(2.6, 3.6)))
+    scene = synth.RoomScene(
+        room_seed, size_m, n_crates=int(rr.integers(0, 5)), n_pillars=int(rr.integers(0, 3))
+    )
+    poses = synth.random_trajectory(rng, n_frames, fps, scene=scene)
+    gain = float(rng.uniform(0.7, 1.3))  # exposure differs between flights
+    noise = synth.DepthNoise(seed=room_seed, sigma_mm_at_1m=DEPTH_SIGMA_MM_AT_1M, invalid_fraction=DEPTH_DROPOUT)
+    return list(synth.render_sequence(scene, poses, intr, gain=gain, depth_noise=noise))
+
+
 def render_set(
-    room_seeds: list[int], n_frames: int, fps: float, intr: Intrinsics, traj_seed: int, cache: Path
+    room_seeds: list[int], n_frames: int, fps: float, intr: Intrinsics, traj_seed: int,
+    cache: Path | None, keep_frames: bool = False,
 ) -> RenderedSet:
-    """Render (or load from `cache`) one sequence per room seed; deterministic from the arguments."""
-    if cache.is_file():
-        z = np.load(cache)
-        color, depth, poses = z["color"], z["depth_mm"], z["T_world_cam"]
-    else:
-        colors, depths, poses_l = [], [], []
-        for k, seed in enumerate(tqdm(room_seeds, desc=f"render {cache.name}", leave=False)):
-            rng = np.random.default_rng([traj_seed, k])
-            scene = synth.RoomScene(seed)
-            poses = synth.random_trajectory(rng, n_frames, fps)
-            frames = synth.render_sequence(scene, poses, intr)
-            colors.append(np.stack([f.color for f in frames]))
-            depths.append(np.stack([f.depth_mm for f in frames]))
-            poses_l.append(np.stack([f.T_world_cam for f in frames]))
-        color, depth, poses = np.stack(colors), np.stack(depths), np.stack(poses_l)
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(cache, color=color, depth_mm=depth, T_world_cam=poses)
+    """Render one sequence per room seed (deterministic from the arguments) and encode it.
+
+    Rendering is ~3 ms a frame at 320 x 240; the encoded set is cached in `cache` (.npz) when given.
+    Frames are rendered at `intr` (larger than the network input, so the area resize anti-aliases
+    the texture as a real camera's optics would) and encoded by `preprocess_frame`.
+    """
     spec = PreprocessSpec()
-    s, n = poses.shape[:2]
-    x = np.empty((s, n, 4, spec.height_px, spec.width_px), np.float16)
-    for i in range(s):
-        for j in range(n):
-            x[i, j] = preprocess_frame(color[i, j], depth[i, j], spec)
-    return RenderedSet(x, poses.astype(np.float64), color, depth, intr)
+    if cache is not None and cache.is_file() and not keep_frames:
+        z = np.load(cache)
+        return RenderedSet(z["x"], z["T_world_cam"], None, intr)
+    s_n = len(room_seeds)
+    x = np.empty((s_n, n_frames, 4, spec.height_px, spec.width_px), np.float16)
+    poses = np.empty((s_n, n_frames, 4, 4))
+    kept: list[list[RgbdFrame]] = []
+    for k, seed in enumerate(tqdm(room_seeds, desc="render", leave=False)):
+        frames = _render_seq(seed, n_frames, fps, intr, np.random.default_rng([traj_seed, k]))
+        for j, f in enumerate(frames):
+            x[k, j] = preprocess_frame(f.color, f.depth_mm, spec)
+            poses[k, j] = f.T_world_cam
+        if keep_frames:
+            kept.append(frames)
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cache, x=x, T_world_cam=poses)
+    return RenderedSet(x, poses, kept if keep_frames else None, intr)
 
 
 def pair_labels(T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -135,9 +166,16 @@ def build_samples(
             for start in range(0, n_frames - window + 1, window - 1):
                 add(s, np.arange(start, start + window))
             continue
-        bases = [np.arange(n_frames), *augment.mbda(n_frames, rng)]
-        for base in bases:
-            for w in augment.sliding_windows(len(base), window_range=WINDOW_RANGE, stride=2, rng=rng):
+        # cumulative rounds of deleted runs of 1-3 frames: ever faster copies, gaps of 1 to ~4 frames
+        masked = augment.mbda(
+            n_frames, rng, min_len=MBDA_MIN_LEN, delete_range=MBDA_DELETE, rounds=MBDA_ROUNDS,
+            run_length_range=(1, 3), cumulative=True,
+        )
+        for base in [np.arange(n_frames), *masked]:
+            wins = augment.sliding_windows(
+                len(base), window_range=WINDOW_RANGE, stride=SLIDE_STRIDE, rng=rng, per_window_size=True
+            )
+            for w in wins:
                 add(s, base[np.asarray(w)])
     return groups
 
@@ -164,7 +202,7 @@ def train(args: argparse.Namespace, data: RenderedSet) -> tuple[VoNet, dict[str,
 
     # labels for every (sequence, i, j) pair used, computed on the fly from poses (cheap)
     model = VoNet(VoNetConfig())
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=WEIGHT_DECAY)
     x_all = torch.from_numpy(data.x)  # float16, converted per batch
     log_every = max(1, args.steps // 20)
     hist: list[dict[str, float]] = []
@@ -231,19 +269,23 @@ def _rotvec_err(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
 def evaluate(onnx_path: Path, data: RenderedSet, step: int) -> dict[str, Any]:
     """Run the runner over each validation sequence (every `step`-th frame), LSTM state carried."""
     odo = LearnedOdometry(onnx_path, intra_op_num_threads=1)
+    T_bc = synth.T_body_cam_forward()
+    T_cb = np.linalg.inv(T_bc)
     rpy, rpy0, t_err, dt, dr, ms = [], [], [], [], [], []
     s_n, n = data.T_world_cam.shape[:2]
     for s in range(s_n):
         odo.reset()
         idx = range(0, n, step)
-        frames = [RgbdFrame(j, data.color[s, j], data.depth_mm[s, j], data.T_world_cam[s, j]) for j in idx]
+        assert data.frames is not None
+        frames = [data.frames[s][j] for j in idx]
         for a, b in itertools.pairwise(frames):
             t0 = time.perf_counter()
             rp = odo.estimate(a, b, data.intrinsics)
             ms.append(1e3 * (time.perf_counter() - t0))
             T_true = relative_pose(a.T_world_cam, b.T_world_cam)
-            rpy.append(angle_errors_deg(rp.T_prev_curr, T_true))
-            rpy0.append(angle_errors_deg(np.eye(4), T_true))  # "no motion" baseline
+            # drone roll / pitch / yaw: the error rotation seen in the body FRD frame
+            rpy.append(angle_errors_deg(T_bc @ rp.T_prev_curr @ T_cb, T_bc @ T_true @ T_cb))
+            rpy0.append(angle_errors_deg(np.eye(4), T_bc @ T_true @ T_cb))  # "no motion" baseline
             d = rp.T_prev_curr[:3, 3] - T_true[:3, 3]
             dt.append(d)
             t_err.append(float(np.linalg.norm(d)))
@@ -275,13 +317,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--augment", choices=("mbda+sliding", "none"), default="mbda+sliding")
     ap.add_argument("--seed", type=int, default=0, help="torch / numpy seed for sampling and init")
     ap.add_argument("--data-seed", type=int, default=0, help="seed of rooms and trajectories")
-    ap.add_argument("--train-seqs", type=int, default=12)
-    ap.add_argument("--val-seqs", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=200, help="frames per training sequence")
-    ap.add_argument("--val-frames", type=int, default=150)
+    ap.add_argument("--train-seqs", type=int, default=40)
+    ap.add_argument("--val-seqs", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=100, help="frames per training sequence")
+    ap.add_argument("--val-frames", type=int, default=120)
     ap.add_argument("--fps", type=float, default=30.0)
-    ap.add_argument("--render-width", type=int, default=160, help="render width, px (height = 3/4)")
-    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--render-width", type=int, default=320, help="render width, px (height = 3/4)")
+    ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--window", type=int, default=7, help="window length, frames, for --augment none")
     ap.add_argument("--lr", type=float, default=2e-3)
@@ -301,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     val_set = render_set(
         [9000 + i for i in range(args.val_seqs)], args.val_frames, args.fps, intr, args.data_seed + 77,
-        args.cache_dir / f"val_{tag}_{args.val_seqs}x{args.val_frames}.npz",
+        None, keep_frames=True,
     )
     print(f"data: train {train_set.x.shape[:2]}, val {val_set.x.shape[:2]} ({time.perf_counter() - t_r:.0f} s)")
 

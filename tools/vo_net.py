@@ -51,6 +51,7 @@ class VoNetConfig:
     spp_levels: tuple[int, ...] = (4, 2, 1)
     embed: int = 128  # FC between SPP and LSTM
     hidden: int = 128  # LSTM state size
+    dropout: float = 0.2  # on the SPP embedding, training only (a pilot memorised its rooms)
 
     def to_dict(self) -> dict[str, object]:
         d = asdict(self)
@@ -189,7 +190,7 @@ class VoNet(nn.Module):
         self.acmix = ACMix(c_prev, cfg.heads, fh, fw)
         self.spp = SPP(cfg.spp_levels, fh, fw)
         n_spp = c_prev * sum(n * n for n in cfg.spp_levels)
-        self.embed = nn.Sequential(nn.Linear(n_spp, cfg.embed), nn.ReLU())
+        self.embed = nn.Sequential(nn.Linear(n_spp, cfg.embed), nn.ReLU(), nn.Dropout(cfg.dropout))
         self.lstm = LSTMStep(cfg.embed, cfg.hidden)
         # head sees the LSTM output and the per-step embedding (a skip, so the current pair always
         # speaks directly and the recurrent path adds temporal context)

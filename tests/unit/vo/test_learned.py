@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import pytest
 
 from flightd.vo.learned import (
     MODEL_AUG_PATH,
+    MODEL_NOAUG_PATH,
     SIDECAR_FORMAT,
     LearnedOdometry,
     PreprocessSpec,
@@ -18,6 +20,8 @@ from flightd.vo.learned import (
 )
 
 SPEC = PreprocessSpec()
+ROT_ERR_MEAN_MAX_DEG = 1.5  # shipped-model bounds, see test_shipped_model_predicts_rendered_motion
+T_ERR_MEAN_MAX_M = 0.03
 
 
 def _frame_arrays(h: int = 96, w: int = 128, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -139,3 +143,78 @@ def test_missing_or_foreign_sidecar_is_a_clear_error(tmp_path: Path) -> None:
 
 def test_shipped_model_path_is_in_the_package() -> None:
     assert MODEL_AUG_PATH.parent.name == "models"
+
+
+# ---------------------------------------------------------------- shipped models on rendered motion
+
+
+def _rendered_sequence(n: int = 16) -> tuple[list, object]:
+    from flightd.vo import synth
+    from flightd.vo.dataset import SEVEN_SCENES
+
+    intr = SEVEN_SCENES.scaled(0.5)  # 320 x 240, as the training renders
+    scene = synth.RoomScene(4242)  # a room seed that neither training (1000+) nor validation (9000+) uses
+    poses = synth.random_trajectory(np.random.default_rng(7), n, 30.0, scene=scene)
+    return list(synth.render_sequence(scene, poses, intr)), intr
+
+
+@pytest.fixture(scope="module")
+def rendered() -> tuple[list, object]:
+    return _rendered_sequence()
+
+
+@pytest.mark.parametrize(("path", "name"), [(MODEL_AUG_PATH, "learned"), (MODEL_NOAUG_PATH, "learned_no_aug")])
+def test_shipped_model_predicts_rendered_motion(path: Path, name: str, rendered: tuple[list, object]) -> None:
+    from flightd.vo.estimator import RelativePoseEstimator
+    from flightd.vo.poses import relative_pose, rotation_angle_rad
+
+    frames, intr = rendered
+    odo = LearnedOdometry(path)
+    assert isinstance(odo, RelativePoseEstimator) and odo.name == name
+    rot_err, t_err, rot_true, t_true = [], [], [], []
+    for a, b in itertools.pairwise(frames):
+        rp = odo.estimate(a, b, intr)
+        assert rp.ok and rp.inliers == 0
+        assert rp.covariance_6x6 is not None and rp.covariance_6x6.shape == (6, 6)
+        T_true = relative_pose(a.T_world_cam, b.T_world_cam)
+        E = np.linalg.inv(T_true) @ rp.T_prev_curr
+        rot_err.append(np.degrees(rotation_angle_rad(E)))
+        t_err.append(float(np.linalg.norm(rp.T_prev_curr[:3, 3] - T_true[:3, 3])))
+        rot_true.append(np.degrees(rotation_angle_rad(T_true)))
+        t_true.append(float(np.linalg.norm(T_true[:3, 3])))
+    # bounds ~3x the validation means (tools/train_vo_net.py, sidecar "val"), and well below what
+    # predicting "no motion" gives on this sequence, so an untrained or broken model fails
+    assert np.mean(rot_err) < ROT_ERR_MEAN_MAX_DEG, (np.mean(rot_err), np.mean(rot_true))
+    assert np.mean(t_err) < T_ERR_MEAN_MAX_M, (np.mean(t_err), np.mean(t_true))
+    assert np.mean(t_err) < 0.6 * np.mean(t_true)
+
+
+def test_reset_zeroes_the_lstm_state(rendered: tuple[list, object]) -> None:
+    frames, intr = rendered
+    odo = LearnedOdometry(MODEL_AUG_PATH)
+    h, c = odo.state
+    assert not h.any() and not c.any()
+    first = odo.estimate(frames[0], frames[1], intr)
+    odo.estimate(frames[1], frames[2], intr)
+    h, c = odo.state
+    assert np.abs(h).max() > 0 and np.abs(c).max() > 0
+    odo.reset()
+    h, c = odo.state
+    assert not h.any() and not c.any()
+    again = odo.estimate(frames[0], frames[1], intr)  # same state, same input -> same output
+    np.testing.assert_allclose(again.T_prev_curr, first.T_prev_curr, atol=1e-6)
+
+
+def test_blank_depth_gives_not_ok_and_bad_frame_raises(rendered: tuple[list, object]) -> None:
+    from flightd.vo.dataset import RgbdFrame
+
+    frames, intr = rendered
+    odo = LearnedOdometry(MODEL_AUG_PATH)
+    a = frames[0]
+    blank = RgbdFrame(1, a.color, np.full_like(a.depth_mm, 65535), a.T_world_cam)
+    rp = odo.estimate(a, blank, intr)
+    assert not rp.ok and "valid depth" in rp.reason
+    np.testing.assert_array_equal(rp.T_prev_curr, np.eye(4))
+    square = RgbdFrame(2, np.zeros((240, 240, 3), np.uint8), np.zeros((240, 240), np.uint16), a.T_world_cam)
+    with pytest.raises(ValueError, match="aspect"):
+        odo.estimate(a, square, intr)
