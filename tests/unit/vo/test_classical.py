@@ -116,14 +116,24 @@ def test_blank_images_fail_softly(frames: list[RgbdFrame]) -> None:
 
 
 def test_texture_in_one_small_patch_is_degenerate(frames: list[RgbdFrame]) -> None:
-    # Given texture only in a 60x60 px patch (1 % of the image), Then the pose is refused.
+    # Given texture only in the most textured 64x64 px block (1.3 % of the image), Then the pose is
+    # refused as degenerate (the inliers span too little of the image to fix the pose).
+    g = frames[0].color.mean(axis=2)
+    energy = np.abs(np.diff(g, axis=1))[:-1, :] + np.abs(np.diff(g, axis=0))[:, :-1]
+    best, v0, u0 = -1.0, 0, 0
+    for v in range(32, 480 - 96, 16):
+        for u in range(32, 640 - 96, 16):
+            e = float(energy[v : v + 64, u : u + 64].sum())
+            if e > best:
+                best, v0, u0 = e, v, u
+
     def patch_only(f: RgbdFrame) -> RgbdFrame:
         c = np.full_like(f.color, 120)
-        c[200:260, 300:360] = f.color[200:260, 300:360]
+        c[v0 : v0 + 64, u0 : u0 + 64] = f.color[v0 : v0 + 64, u0 : u0 + 64]
         return _with(f, color=c)
 
     # Dense corners and low minimum counts, so the patch passes every count check.
-    vo = ClassicalOdometry(ClassicalConfig(corner_min_distance_px=2, min_tracks=8, min_inliers=8))
+    vo = ClassicalOdometry(ClassicalConfig(corner_min_distance_px=2, min_tracks=6, min_inliers=6))
     r = vo.estimate(patch_only(frames[0]), patch_only(frames[1]), INTR)
     assert not r.ok
     assert "degenerate" in r.reason, r.reason
