@@ -50,10 +50,10 @@ class ClassicalConfig:
     corner_quality: float = 0.003  # Shi-Tomasi quality level relative to the strongest corner
     corner_min_distance_px: int = 7  # spreads corners over the image (PnP conditioning)
     corner_block_size: int = 5
-    klt_win_px: int = 21
+    klt_win_px: int = 15  # smaller windows straddle fewer depth edges: more accurate and 2x faster than 21
     klt_levels: int = 3  # pyramid levels above the base: tracks motions of ~ 2^3 * win / 2 px
-    klt_iters: int = 40
-    klt_eps_px: float = 0.003  # stop LK when the update is below this (sub-pixel accuracy)
+    klt_iters: int = 30
+    klt_eps_px: float = 0.01  # stop LK when the update is below this (0.003 costs 2x for no gain)
     fb_max_px: float = 0.25  # forward-backward consistency; rejects occlusions and drifting tracks
     min_depth_m: float = 0.15
     max_depth_m: float = 10.0
