@@ -50,6 +50,11 @@ class ClassicalConfig:
     corner_quality: float = 0.003  # Shi-Tomasi quality level relative to the strongest corner
     corner_min_distance_px: int = 7  # spreads corners over the image (PnP conditioning)
     corner_block_size: int = 5
+    # Gaussian pre-blur: aliased high-frequency texture pulls KLT toward integer displacements
+    # ("pixel locking"), which biases slow lateral motion short; 0 disables.
+    # σ = 1 px halves that drift (0.56 % -> 0.28 % short on 1 m of lateral motion, flight max deviation
+    # 3.4 -> 2.1 cm) for a little more frame-to-frame noise (pitch 0.0012 -> 0.0020 deg mean).
+    pre_blur_sigma_px: float = 1.0
     klt_win_px: int = 15  # smaller windows straddle fewer depth edges: more accurate and 2x faster than 21
     klt_levels: int = 3  # pyramid levels above the base: tracks motions of ~ 2^3 * win / 2 px
     klt_iters: int = 30
@@ -157,7 +162,9 @@ class ClassicalOdometry:
 
     def _gray(self, frame: RgbdFrame) -> np.ndarray:
         c = frame.color
-        return c if c.ndim == 2 else cv2.cvtColor(c, cv2.COLOR_RGB2GRAY)
+        g = c if c.ndim == 2 else cv2.cvtColor(c, cv2.COLOR_RGB2GRAY)
+        sigma = self.config.pre_blur_sigma_px
+        return cv2.GaussianBlur(g, (0, 0), sigma) if sigma > 0 else g
 
     def _keyframe(self, frame: RgbdFrame, intrinsics: Intrinsics, gray: np.ndarray | None) -> _Keyframe:
         """Detect corners on ``frame`` and back-project them with its depth."""

@@ -11,9 +11,10 @@ multirotor's: body z along -(a - g) (thrust opposes the specific force) at a fix
 camera tilts with every acceleration. The IMU measures exactly that motion (gyro = the rate between
 consecutive attitudes, accel = R_wbᵀ (a - g)) plus noise and constant biases.
 
-Controller: a_cmd = a_ref + k_p (p_ref - p̂) + k_d (v_ref - v̂), clipped to the acceleration limits,
-with (p̂, v̂) from the UKF only. The reference stops at every waypoint (trapezoidal speed per
-segment), as a mission would for a square survey path.
+Controller: a_cmd = a_ref + k_p (p_ref - p̂) + k_d (v_ref - v̂) + k_i ∫(p_ref - p̂) dt, clipped to the
+acceleration limits (integral clamped against wind-up), with (p̂, v̂) from the UKF only. The
+reference stops at every waypoint (trapezoidal speed per segment), as a mission would for a square
+survey path.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from flightd.vo.classical import ClassicalOdometry
+from flightd.vo.classical import ClassicalConfig, ClassicalOdometry
 from flightd.vo.dataset import SEVEN_SCENES, Intrinsics, RgbdFrame
 from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward
 from flightd.vo.ukf import GRAVITY_NED_MPS2, ImuNoise, VisualInertialUkf, log_so3
@@ -129,8 +130,12 @@ class FlightConfig:
     yaw_rad: float = math.pi / 2  # face east: the long wall 2-4 m away fills the view
     fps: float = 30.0
     imu_rate_hz: float = 200.0
-    kp_per_s2: float = 12.0  # ω_n ≈ 3.5 rad/s; with the 0.08 s attitude lag the phase margin is ~45°
-    kd_per_s: float = 6.5  # ζ ≈ 0.94
+    # PID with the triple pole at ω = 2 rad/s: kd = 3ω, kp = 3ω², ki = ω³ (the integral takes out the
+    # slow gust; the 0.08 s attitude lag leaves ~40° of phase margin at the ~6 rad/s crossover).
+    kp_per_s2: float = 12.0
+    kd_per_s: float = 6.0
+    ki_per_s3: float = 8.0
+    max_integral_mps2: float = 0.5  # anti-windup: the integral alone never commands more than this
     max_accel_xy_mps2: float = 3.0  # ~17 deg tilt
     max_accel_z_mps2: float = 2.0
     actuator_tau_s: float = 0.08
@@ -139,6 +144,7 @@ class FlightConfig:
     gyro_bias_radps: tuple[float, float, float] = (0.002, -0.0015, 0.001)
     accel_bias_mps2: tuple[float, float, float] = (0.03, -0.02, 0.04)
     imu_noise: ImuNoise = field(default_factory=ImuNoise)
+    vo: ClassicalConfig = field(default_factory=ClassicalConfig)
     intrinsics: Intrinsics = SEVEN_SCENES
     scene_seed: int = 7
     room_size_m: tuple[float, float, float] = (8.0, 6.0, 3.0)
@@ -196,6 +202,7 @@ def fly_path(
     v = np.zeros(3)
     a_act = np.zeros(3)
     gust = np.zeros(3)
+    integ = np.zeros(3)  # k_i ∫ e_p dt, m/s²
     a = a_act + gust
     R = _attitude(a, cfg.yaw_rad)
 
@@ -203,7 +210,7 @@ def fly_path(
     T0 = np.eye(4)
     T0[:3, :3], T0[:3, 3] = R, p
     ukf.initialize(T0, v)  # the take-off point is known; from here on no absolute fix
-    vo = ClassicalOdometry()
+    vo = ClassicalOdometry(cfg.vo)
 
     def render(k: int) -> RgbdFrame:
         T_wb = np.eye(4)
@@ -226,7 +233,9 @@ def fly_path(
         ts.append(t)
         pt.append(p.copy())
         pe.append(s.p_world_m.copy())
-        a_cmd = a_ref + cfg.kp_per_s2 * (p_ref - s.p_world_m) + cfg.kd_per_s * (v_ref - s.v_world_mps)
+        e_p = p_ref - s.p_world_m
+        integ = np.clip(integ + cfg.ki_per_s3 * dt * e_p, -cfg.max_integral_mps2, cfg.max_integral_mps2)
+        a_cmd = a_ref + cfg.kp_per_s2 * e_p + cfg.kd_per_s * (v_ref - s.v_world_mps) + integ
         n_xy = math.hypot(a_cmd[0], a_cmd[1])
         if n_xy > cfg.max_accel_xy_mps2:
             a_cmd[:2] *= cfg.max_accel_xy_mps2 / n_xy

@@ -13,7 +13,7 @@ from flightd.vo.classical import ClassicalConfig, ClassicalOdometry
 from flightd.vo.dataset import SEVEN_SCENES, RgbdFrame
 from flightd.vo.estimator import RelativePoseEstimator
 from flightd.vo.poses import angle_errors_deg, relative_pose
-from flightd.vo.synth import RoomScene, random_trajectory, render_sequence
+from flightd.vo.synth import RoomScene, T_world_cam_from_body, random_trajectory, render_sequence
 
 INTR = SEVEN_SCENES
 N_FRAMES = 8
@@ -160,3 +160,22 @@ def test_wrong_dtypes_and_shapes_raise(frames: list[RgbdFrame]) -> None:
         vo.estimate(f, float_color, INTR)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"expected color and depth of 240x320"):
         vo.estimate(f, frames[1], INTR.scaled(0.5))
+
+
+@pytest.mark.parametrize(("blur_px", "should_pass"), [(1.0, True), (0.0, False)])
+def test_chained_lateral_motion_has_small_scale_drift(blur_px: float, should_pass: bool) -> None:
+    # Given 45 frames sliding sideways at 0.5 m/s past a wall 2-4 m away (the flight's worst case),
+    # When the odometry is chained, Then the travelled distance is short by less than 0.45 %; without
+    # the pre-blur, pixel locking on the aliased texture makes it ~0.6 % (measured 0.29 % and 0.64 %).
+    scene = RoomScene(7, n_pillars=0)
+    poses = [T_world_cam_from_body(np.array([3.0 + 0.5 * k / 30.0, 2.0, -1.5]), 0.0, 0.0, np.pi / 2) for k in range(45)]
+    frames = [RgbdFrame(k, *scene.render(T, INTR), T) for k, T in enumerate(poses)]
+    vo = ClassicalOdometry(ClassicalConfig(pre_blur_sigma_px=blur_px))
+    T = poses[0].copy()
+    for prev, curr in itertools.pairwise(frames):
+        r = vo.estimate(prev, curr, INTR)
+        assert r.ok
+        T = T @ r.T_prev_curr
+    travelled_m = float(np.linalg.norm(poses[-1][:3, 3] - poses[0][:3, 3]))
+    shortfall = float(np.linalg.norm(T[:3, 3] - poses[-1][:3, 3])) / travelled_m
+    assert (shortfall < 0.0045) == should_pass, shortfall
