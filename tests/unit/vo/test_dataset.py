@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import math
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from flightd.vo.dataset import (
     SEVEN_SCENES,
@@ -53,6 +56,11 @@ def test_round_trip_is_bit_exact(tmp_path: Path) -> None:
         assert np.array_equal(a.T_world_cam, b.T_world_cam)  # exact, not approximately
     assert np.array_equal(seq.poses(), np.stack([f.T_world_cam for f in frames]))
     assert seq[-1].index == 3
+    np.testing.assert_array_equal(seq.color(2), frames[2].color)
+    np.testing.assert_array_equal(seq.depth_mm(-1), frames[3].depth_mm)
+    assert np.array_equal(seq.pose(1), frames[1].T_world_cam)
+    with pytest.raises(IndexError):
+        seq[4]
 
 
 def test_color_is_rgb_not_bgr(tmp_path: Path) -> None:
@@ -273,3 +281,17 @@ def test_materialise_sequence_copies_exact_frames(tmp_path: Path) -> None:
         assert np.array_equal(dst[j].T_world_cam, frames[i].T_world_cam)
     with pytest.raises(DatasetError, match="already holds"):
         materialise_sequence(src, [1], tmp_path / "dst")
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 12), st.integers(1, 12))
+def test_round_trip_property(seed: int, width: int, height: int) -> None:
+    # Any image size and any rigid pose survive bit-exactly (17 significant digits in the pose text).
+    intr = Intrinsics(width, height, 10.0, 10.0, width / 2, height / 2)
+    frames = _frames(2, intr, seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        write_sequence(Path(tmp) / "s", frames, intr)
+        seq = read_sequence(Path(tmp) / "s")
+        for a, b in zip(frames, seq, strict=True):
+            assert np.array_equal(a.color, b.color) and np.array_equal(a.depth_mm, b.depth_mm)
+            assert np.array_equal(a.T_world_cam, b.T_world_cam)
