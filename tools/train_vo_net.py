@@ -71,9 +71,10 @@ from tools.vo_net import VoNet, VoNetConfig, count_params, export_onnx, pose_los
 BETA = 3.0  # quaternion-distance weight in the loss (vo_net.pose_loss says why)
 WINDOW_RANGE = (4, 10)  # sliding-window lengths, frames (3-9 LSTM steps)
 SLIDE_STRIDE = 3  # frames between window starts
-# MbDA: the paper masks sequences > 100 frames, 5-50 frames per round; ours are 100 frames long
-MBDA_MIN_LEN = 60
-MBDA_DELETE = (10, 30)
+# MbDA: the paper masks sequences > 100 frames, 5-50 frames per round (5-50 %); ours are 30 frames
+# long (many short flights: with 40 long ones a pilot memorised each flight's velocity from its look)
+MBDA_MIN_LEN = 20
+MBDA_DELETE = (3, 10)
 MBDA_ROUNDS = 4
 WEIGHT_DECAY = 4e-4  # the paper's "attenuation" (Table I)
 
@@ -96,26 +97,27 @@ DEPTH_SIGMA_MM_AT_1M = 1.5
 DEPTH_DROPOUT = 0.02
 
 
-def _render_seq(
-    room_seed: int, n_frames: int, fps: float, intr: Intrinsics, rng: np.random.Generator
-) -> list[RgbdFrame]:
+def _room(room_seed: int) -> synth.RoomScene:
     # room size and clutter vary with the seed too (6 fixed-size rooms were memorised in a pilot)
     rr = np.random.default_rng([room_seed, 99])
     size_m = (float(rr.uniform(5.0, 10.0)), float(rr.uniform(4.0, 8.0)), float(rr.uniform(2.6, 3.6)))
-    scene = synth.RoomScene(
-        room_seed, size_m, n_crates=int(rr.integers(0, 5)), n_pillars=int(rr.integers(0, 3))
-    )
+    return synth.RoomScene(room_seed, size_m, n_crates=int(rr.integers(0, 5)), n_pillars=int(rr.integers(0, 3)))
+
+
+def _render_seq(
+    scene: synth.RoomScene, noise_seed: int, n_frames: int, fps: float, intr: Intrinsics, rng: np.random.Generator
+) -> list[RgbdFrame]:
     poses = synth.random_trajectory(rng, n_frames, fps, scene=scene)
     gain = float(rng.uniform(0.7, 1.3))  # exposure differs between flights
-    noise = synth.DepthNoise(seed=room_seed, sigma_mm_at_1m=DEPTH_SIGMA_MM_AT_1M, invalid_fraction=DEPTH_DROPOUT)
+    noise = synth.DepthNoise(seed=noise_seed, sigma_mm_at_1m=DEPTH_SIGMA_MM_AT_1M, invalid_fraction=DEPTH_DROPOUT)
     return list(synth.render_sequence(scene, poses, intr, gain=gain, depth_noise=noise))
 
 
 def render_set(
-    room_seeds: list[int], n_frames: int, fps: float, intr: Intrinsics, traj_seed: int,
+    room_seeds: list[int], seqs_per_room: int, n_frames: int, fps: float, intr: Intrinsics, traj_seed: int,
     cache: Path | None, keep_frames: bool = False,
 ) -> RenderedSet:
-    """Render one sequence per room seed (deterministic from the arguments) and encode it.
+    """Render `seqs_per_room` flights in each room (deterministic from the arguments) and encode them.
 
     Rendering is ~3 ms a frame at 320 x 240; the encoded set is cached in `cache` (.npz) when given.
     Frames are rendered at `intr` (larger than the network input, so the area resize anti-aliases
@@ -125,17 +127,21 @@ def render_set(
     if cache is not None and cache.is_file() and not keep_frames:
         z = np.load(cache)
         return RenderedSet(z["x"], z["T_world_cam"], None, intr)
-    s_n = len(room_seeds)
+    s_n = len(room_seeds) * seqs_per_room
     x = np.empty((s_n, n_frames, 4, spec.height_px, spec.width_px), np.float16)
     poses = np.empty((s_n, n_frames, 4, 4))
     kept: list[list[RgbdFrame]] = []
-    for k, seed in enumerate(tqdm(room_seeds, desc="render", leave=False)):
-        frames = _render_seq(seed, n_frames, fps, intr, np.random.default_rng([traj_seed, k]))
-        for j, f in enumerate(frames):
-            x[k, j] = preprocess_frame(f.color, f.depth_mm, spec)
-            poses[k, j] = f.T_world_cam
-        if keep_frames:
-            kept.append(frames)
+    k = 0
+    for seed in tqdm(room_seeds, desc="render", leave=False):
+        scene = _room(seed)
+        for r in range(seqs_per_room):
+            frames = _render_seq(scene, seed * 100 + r, n_frames, fps, intr, np.random.default_rng([traj_seed, k]))
+            for j, f in enumerate(frames):
+                x[k, j] = preprocess_frame(f.color, f.depth_mm, spec)
+                poses[k, j] = f.T_world_cam
+            if keep_frames:
+                kept.append(frames)
+            k += 1
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
         np.savez(cache, x=x, T_world_cam=poses)
@@ -218,11 +224,21 @@ def train(args: argparse.Namespace, data: RenderedSet) -> tuple[VoNet, dict[str,
         picks = rng.integers(0, len(pool), args.batch)
         seqs = np.array([pool[i][0] for i in picks])
         idx = np.stack([pool[i][1] for i in picks])  # B x length
+        if args.flip_reverse:
+            # time reversal: the same frames backwards (labels follow from the reversed poses)
+            rev = rng.random(args.batch) < 0.5
+            idx[rev] = idx[rev, ::-1]
         frames = x_all[torch.from_numpy(seqs)[:, None], torch.from_numpy(idx)].float()  # B x L x 4 x H x W
         T = data.T_world_cam[seqs[:, None], idx]  # B x L x 4 x 4
         lab = [pair_labels(T[b]) for b in range(args.batch)]
         t_true = torch.from_numpy(np.stack([a for a, _ in lab]))  # B x L-1 x 3
         q_true = torch.from_numpy(np.stack([b for _, b in lab]))
+        if args.flip_reverse:
+            # left-right mirror (x -> -x, cx is the image centre): t' = (-tx, ty, tz), q' = (w, x, -y, -z)
+            flip = torch.from_numpy(rng.random(args.batch) < 0.5)
+            frames[flip] = frames[flip].flip(-1)
+            t_true[flip, :, 0] *= -1
+            q_true[flip, :, 2:] *= -1
         h, c = model.init_state(args.batch)
         loss = torch.zeros(())
         lt_sum = torch.zeros(())
@@ -317,9 +333,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--augment", choices=("mbda+sliding", "none"), default="mbda+sliding")
     ap.add_argument("--seed", type=int, default=0, help="torch / numpy seed for sampling and init")
     ap.add_argument("--data-seed", type=int, default=0, help="seed of rooms and trajectories")
-    ap.add_argument("--train-seqs", type=int, default=40)
+    ap.add_argument("--train-rooms", type=int, default=40)
+    ap.add_argument("--seqs-per-room", type=int, default=3)
     ap.add_argument("--val-seqs", type=int, default=3)
-    ap.add_argument("--frames", type=int, default=100, help="frames per training sequence")
+    ap.add_argument("--frames", type=int, default=30, help="frames per training sequence")
+    ap.add_argument(
+        "--flip-reverse", type=int, default=1, help="1: random mirror and time reversal of samples (both arms)"
+    )
     ap.add_argument("--val-frames", type=int, default=120)
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--render-width", type=int, default=320, help="render width, px (height = 3/4)")
@@ -338,11 +358,11 @@ def main(argv: list[str] | None = None) -> int:
     tag = f"seed{args.data_seed}_w{args.render_width}_fps{args.fps:g}"
     t_r = time.perf_counter()
     train_set = render_set(
-        [1000 + i for i in range(args.train_seqs)], args.frames, args.fps, intr, args.data_seed,
-        args.cache_dir / f"train_{tag}_{args.train_seqs}x{args.frames}.npz",
+        [1000 + i for i in range(args.train_rooms)], args.seqs_per_room, args.frames, args.fps, intr,
+        args.data_seed, args.cache_dir / f"train_{tag}_{args.train_rooms}x{args.seqs_per_room}x{args.frames}.npz",
     )
     val_set = render_set(
-        [9000 + i for i in range(args.val_seqs)], args.val_frames, args.fps, intr, args.data_seed + 77,
+        [9000 + i for i in range(args.val_seqs)], 1, args.val_frames, args.fps, intr, args.data_seed + 77,
         None, keep_frames=True,
     )
     print(f"data: train {train_set.x.shape[:2]}, val {val_set.x.shape[:2]} ({time.perf_counter() - t_r:.0f} s)")
@@ -377,7 +397,9 @@ def main(argv: list[str] | None = None) -> int:
             "epochs": round(info["epochs"], 2),
             "samples": info["n_samples"],
             "pairs": info["n_pairs"],
-            "train_seqs": args.train_seqs,
+            "train_rooms": args.train_rooms,
+            "seqs_per_room": args.seqs_per_room,
+            "flip_reverse": bool(args.flip_reverse),
             "frames": args.frames,
             "fps": args.fps,
             "render_wh": [intr.width, intr.height],
