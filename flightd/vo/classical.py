@@ -89,13 +89,13 @@ def rotvec_from_matrix(R: F64) -> F64:
         return w  # angle ≈ sin(angle)
     if cos < -0.99:  # near pi: sin is ill-conditioned, use OpenCV's symmetric-part solution
         rv, _ = cv2.Rodrigues(R)
-        return rv.reshape(3)
-    return w * (np.arctan2(s, cos) / s)
+        return np.asarray(rv, dtype=np.float64).reshape(3)
+    return np.asarray(w * (np.arctan2(s, cos) / s), dtype=np.float64)
 
 
 def _matrix_from_rotvec(rv: F64) -> F64:
     R, _ = cv2.Rodrigues(np.asarray(rv, dtype=np.float64).reshape(3, 1))
-    return R
+    return np.asarray(R, dtype=np.float64)
 
 
 def _pose_from_rt(rvec: F64, tvec: F64) -> F64:
@@ -192,8 +192,8 @@ class ClassicalOdometry:
         z = depth_m[v, u].astype(np.float64)
         K = intrinsics.K
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-        pts = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1)
-        return _Keyframe(frame.color, int(frame.index), gray, corners, pts)
+        pts = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1).astype(np.float64)
+        return _Keyframe(frame.color, int(frame.index), gray, corners.astype(np.float32), pts)
 
     def estimate(self, prev: RgbdFrame, curr: RgbdFrame, intrinsics: Intrinsics) -> RelativePose:
         _check_frame(prev, intrinsics, "prev")
@@ -244,7 +244,7 @@ class ClassicalOdometry:
         q = p1.reshape(-1, 2)
         inside = (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
         good = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb < c.fb_max_px) & inside
-        return p1, good
+        return np.asarray(p1, dtype=np.float32), good
 
     def _solve(self, kf: _Keyframe, curr_gray: np.ndarray, intrinsics: Intrinsics) -> RelativePose:
         c = self.config
@@ -285,6 +285,8 @@ class ClassicalOdometry:
         if spread < c.min_spread_frac:
             return failed_pose(f"degenerate geometry: inliers cover {spread:.3f} of the image", n_in)
 
+        rvec = np.asarray(rvec, dtype=np.float64).reshape(3)
+        tvec = np.asarray(tvec, dtype=np.float64).reshape(3)
         T_curr_prev = _pose_from_rt(rvec, tvec)
         T_prev_curr = _inv(T_curr_prev)
         ang = float(np.linalg.norm(rvec))

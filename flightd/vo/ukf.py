@@ -135,7 +135,7 @@ class _BatchUkf(UnscentedKalmanFilter):  # type: ignore[misc]
 
     def predict(self, dt: float | None = None, UT: object = None, fx: object = None, **fx_args: object) -> None:
         dt = self._dt if dt is None else dt
-        sigmas = self.points_fn.sigma_points(self.x, self.P)
+        sigmas = self.points_fn.sigma_points(self.x, self.P)  # type: ignore[has-type]
         self.sigmas_f = self.fx_batch(sigmas, dt, **fx_args)  # type: ignore[operator]
         self.x, self.P = unscented_transform(self.sigmas_f, self.Wm, self.Wc, self.Q)
 
@@ -169,10 +169,10 @@ def _orthonormalize(R: F64) -> F64:
 def _robust_sqrt(P: F64) -> F64:
     """U with UᵀU = P: Cholesky, or the eigen square root when P is only PSD (right after cloning)."""
     try:
-        return np.linalg.cholesky(P).T
+        return np.asarray(np.linalg.cholesky(P).T, dtype=np.float64)
     except np.linalg.LinAlgError:
         w, V = np.linalg.eigh(0.5 * (P + P.T))
-        return (V * np.sqrt(np.clip(w, 0.0, None))).T
+        return np.asarray((V * np.sqrt(np.clip(w, 0.0, None))).T, dtype=np.float64)
 
 
 @dataclass(frozen=True)
