@@ -120,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, row in res.items():
         if not isinstance(row, dict) or name == "missing_reasons":
             continue
-        print(f"{name:16s} {row['median_ms']:10.2f} {row.get('p90_ms', float('nan')):8.2f} {row.get('mean_ms', float('nan')):8.2f}")
+        rest = "".join(f" {row[k]:8.2f}" if k in row else f" {'-':>8s}" for k in ("p90_ms", "mean_ms"))
+        print(f"{name:16s} {row['median_ms']:10.2f}{rest}")
     for name in res["missing"]:
         print(f"{name:16s} missing: {res['missing_reasons'][name]}")
     return 0
