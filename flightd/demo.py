@@ -39,6 +39,7 @@ MISSION_EVENTS = (
 )
 NEAR_M = 1.0  # tracker error "within 1 m" of the camera
 FAR_BAND_M = (2.5, 3.5)  # and "at 3 m"
+ON_TARGET_M = 0.3  # an estimate this close to the true hole is following it (else: a distractor)
 
 
 async def one_run(seed: int, speed: float, scenario: str | None, profile: str, quiet: bool) -> dict[str, Any]:
@@ -142,15 +143,24 @@ def evaluate(truth: list[dict[str, Any]], mission: list[dict[str, Any]]) -> dict
         lat = [r["tip_lateral_error_m"] for r in truth if r.get("touching") and r.get("tip_lateral_error_m")]
         if lat:
             out["ee_error_mm"] = round(1000 * statistics.median(lat), 2)
+    # Over the mission only: before ACQUIRE the tracker may follow any hole-like spot it saw first.
+    t_from = t_acquire if t_acquire is not None else math.inf
     pairs = [
         (r["target_est_body_m"], r["target_true_body_m"])
         for r in truth
-        if r.get("target_est_body_m") is not None and r.get("target_true_body_m") is not None
+        if r["t_s"] >= t_from
+        and r.get("target_est_body_m") is not None
+        and r.get("target_true_body_m") is not None
     ]
-    errs_m = [math.dist(e, t) for e, t in pairs]
+    # Estimation error while the tracker follows the hole; how often it follows something else (a
+    # distractor) is reported apart, as the selection rate, so one does not hide the other.
+    on_hole = [(e, t) for e, t in pairs if math.dist(e, t) <= ON_TARGET_M]
+    out["target_selected_fraction"] = round(len(on_hole) / len(pairs), 3) if pairs else None
+    errs_m = [math.dist(e, t) for e, t in on_hole]
     out["tracker_error_cm"] = round(100 * statistics.fmean(errs_m), 2) if errs_m else None
-    near = [math.dist(e, t) for e, t in pairs if math.hypot(*t) <= NEAR_M + 0.45]
-    far = [math.dist(e, t) for e, t in pairs if FAR_BAND_M[0] <= math.hypot(*t) <= FAR_BAND_M[1]]
+    # body-frame distance of the hole minus the 0.45 m from body origin to camera ~ camera range
+    near = [math.dist(e, t) for e, t in on_hole if math.hypot(*t) <= NEAR_M + 0.45]
+    far = [math.dist(e, t) for e, t in on_hole if FAR_BAND_M[0] <= math.hypot(*t) <= FAR_BAND_M[1]]
     out["tracker_error_near_cm"] = round(100 * statistics.fmean(near), 2) if near else None
     out["tracker_error_far_cm"] = round(100 * statistics.fmean(far), 2) if far else None
     out["tracker_samples"] = len(pairs)

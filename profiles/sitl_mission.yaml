@@ -24,6 +24,7 @@ perception:
     # one confirmed: the wall has hole-like distractors. The tip rides 6 cm below the camera, 55 cm ahead.
     selection: nearest_aim
     aim_cam: [0.0, 0.108, 0.994]
+    aim_max_rad: 0.25                # ~14 deg: a spot farther off the aim is not what we are pointed at
 operator:
   enabled: true
 control:
@@ -37,16 +38,17 @@ control:
     - {action: land}
   policies:
     enabled: [visual_servo, normal_keeping, distance_keeping, stabilisation, damping, integral, hover]
-    visual_servo: {kp_1ps2: 4.0, kd_1ps: 4.0}
+    visual_servo: {kp_1ps2: 10.0, kd_1ps: 6.0}
     distance_keeping: {time_constant_s: 0.5, kv_1ps: 4.0}
     integral: {ki_1ps3: 1.5}
 mission:
+  target_lost_timeout_s: 2.0
   acquire_min_s: 3.0                 # hover still: every hole-like spot in view gets confirmed first
   standoff_m: 1.0
   approach_speed_mps: 0.08
-  final_approach_distance_m: 0.06    # the last 6 cm: 1 cm/s, only while aligned within 4 mm
+  final_approach_distance_m: 0.06    # the last 6 cm at 1 cm/s, only while aligned within 12 mm
   final_approach_speed_mps: 0.01
-  final_align_tolerance_m: 0.004
+  final_align_tolerance_m: 0.012    # on the 3 cm block: the servo slides the tip in under a light touch
   contact_distance_m: 0.002          # the seated tip: radius 1.5 mm from the wall plane
   touch_tolerance_m: 0.004           # seated when within 6 mm of the wall (the block face is at 11.5)
   require_seated: true

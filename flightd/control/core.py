@@ -89,6 +89,7 @@ class ControlCore:
         self._mission_cmds: list[MissionCommand] = []
         self._mission_running = False  # a mission plan step is being flown (ACTIVE)
         self.manual_rate_mps = 0.0
+        self._last_mission_out: ControllerOutput | None = None
         self.mode = ControlMode.IDLE
         self.reason = "waiting for engage" if not config.auto_engage else "waiting for link and odometry"
         self.hold_p: Vec3 = ZERO3
@@ -223,21 +224,7 @@ class ControlCore:
             assert self.runner is not None
             ref = self.runner.update(t_s, fresh.p_ned_m, dt)
             if ref.mission and self.mission is not None:
-                if not self._mission_running:
-                    self._mission_running = True
-                    self.mission.start(fresh)
-                    self._mission_cmds.insert(0, MissionCommand(MissionCommandKind.ENGAGE, source="plan"))
-                w = world or MissionWorld(None, 0.0, math.nan)
-                cmds, self._mission_cmds = self._mission_cmds, []
-                mission_out = self.mission.step(
-                    t_s, fresh, w.target, w.arm_angle_rad, w.contact_force_n, link_ok, cmds, self.manual_rate_mps
-                )
-                if mission_out.mission.state is MissionState.DONE:
-                    self._mission_running = False
-                    self.runner.finish_mission_step(fresh.p_ned_m)
-                    self.hold_p = fresh.p_ned_m
-                    self.hold_yaw = yaw_from_quat(fresh.q_wxyz)
-                sp = mission_out.setpoint
+                sp, mission_out = self._mission_step(t_s, fresh, link_ok, world)
             elif ref.mission:
                 ref = replace(
                     ref, mission=False, failed="plan has a mission step but no mission controller (perception off)"
@@ -283,6 +270,37 @@ class ControlCore:
             hold_p_ned_m=self.hold_p,
         )
         return StepResult(sp, tuple(requests), state, changed, note, mission_out)
+
+    def _mission_step(
+        self, t_s: float, fresh: Odometry, link_ok: bool, world: MissionWorld | None
+    ) -> tuple[Setpoint, ControllerOutput | None]:
+        """One tick of a mission plan step: a mission solve at mission_control.rate_hz, and the last
+        command again in between (the vehicle's acceleration lag needs no more; the loop keeps its
+        time for the rest). The mission runs on the data's time (the odometry stamp), like the
+        tracker and the sensor frames it combines: the link clock's estimate can lead it when the
+        autopilot runs slower than real time."""
+        assert self.mission is not None and self.runner is not None
+        if not self._mission_running:
+            self._mission_running = True
+            self._last_mission_out = None
+            self.mission.start(fresh)
+            self._mission_cmds.insert(0, MissionCommand(MissionCommandKind.ENGAGE, source="plan"))
+        last = self._last_mission_out
+        period_s = 1.0 / self.mission.cfg.rate_hz
+        if last is not None and not self._mission_cmds and 0.0 <= fresh.t_s - last.setpoint.t_s < period_s * 0.999:
+            return replace(last.setpoint, t_s=t_s), None
+        w = world or MissionWorld(None, 0.0, math.nan)
+        cmds, self._mission_cmds = self._mission_cmds, []
+        out = self.mission.step(
+            fresh.t_s, fresh, w.target, w.arm_angle_rad, w.contact_force_n, link_ok, cmds, self.manual_rate_mps
+        )
+        self._last_mission_out = out
+        if out.mission.state is MissionState.DONE:
+            self._mission_running = False
+            self.runner.finish_mission_step(fresh.p_ned_m)
+            self.hold_p = fresh.p_ned_m
+            self.hold_yaw = yaw_from_quat(fresh.q_wxyz)
+        return out.setpoint, out
 
     def _start_entering(self, t_s: float, odom: Odometry) -> bool:
         self.hold_p = odom.p_ned_m

@@ -35,6 +35,7 @@ from flightd.tracking.core import TrackEstimate
 log = get_logger("flightd.control")
 
 STATE_PUBLISH_PERIOD_S = 0.1
+LIMITED_LOG_PERIOD_S = 1.0  # "setpoint limited" at most this often
 MISSION_LOG_PERIOD_S = 0.5  # the "mission" log line: what the mission sees and commands  # control_state at 10 Hz besides every change
 SHUTDOWN_HOLD_S = 0.3  # hold setpoints streamed before the autopilot is asked to hold
 SHUTDOWN_COMMAND_TIMEOUT_S = 2.0  # the hold-mode request on shutdown
@@ -86,6 +87,8 @@ class ControlTask:
         self._last_mission_t = -math.inf
         self._last_mission_state = ""
         self._last_mission_log_t = -math.inf
+        self._last_limited_log_t = -math.inf
+        self._limited_since_log = 0
         self.contact_timeout_s = 0.5  # an older force reading counts as unknown
         self.setpoint_period_s = 1.0 / setpoint_rate_hz
         self.odometry_timeout_s = odometry_timeout_s
@@ -114,9 +117,10 @@ class ControlTask:
             self.step_once(odom)
 
     def step_once(self, odom: Odometry | None) -> None:
-        t_s = self.clock.now_s()
-        if odom is not None:
-            t_s = max(t_s, odom.t_s)
+        # A fresh sample's own stamp is the time (the autopilot's clock, exactly); the link clock's
+        # estimate is used only when none came, and can run ahead when the autopilot slows down
+        # (a SITL below real time), which would make streaming odometry look stale.
+        t_s = odom.t_s if odom is not None and math.isfinite(odom.t_s) else self.clock.now_s()
         self._measure_rate(t_s)
         cmd = self.commands.get_nowait()
         world = self._mission_world(t_s)
@@ -133,7 +137,13 @@ class ControlTask:
                 step=res.state.step_name or None,
             )
         if res.note:
-            log.warning("setpoint limited", note=res.note)
+            # At most one line a second (with the count): a limit that binds every tick would
+            # otherwise spend the loop's time writing logs.
+            self._limited_since_log += 1
+            if _elapsed(t_s, self._last_limited_log_t) >= LIMITED_LOG_PERIOD_S:
+                log.warning("setpoint limited", note=res.note, count=self._limited_since_log)
+                self._last_limited_log_t = t_s
+                self._limited_since_log = 0
         if res.state.step_index != self._last_step_index and self.core.runner is not None:
             self._last_step_index = res.state.step_index
             log.info(

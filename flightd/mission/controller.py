@@ -99,6 +99,10 @@ class MissionControlConfig:
     search_push_mps2: float = param(
         0.1, "m/s^2", 0.0, 3.0, "lighter preload while the tip touches beside the hole, so the servo can slide it in"
     )
+    rate_hz: float = param(
+        50.0, "Hz", 5.0, 1000.0, "mission and policy steps per second (odometry arrives at 200 Hz; the "
+        "vehicle's 80 ms acceleration lag needs no more, and the loop keeps time for everything else)",
+    )
     plane_timeout_s: float = param(0.5, "s", 0.05, 10.0, "a ToF wall plane older than this is unknown")
     plane_min_inliers: float = param(0.3, "", 0.0, 1.0, "plane fits with fewer inliers are ignored")
     max_rate_cmd_radps: float = param(0.6, "rad/s", 0.01, 5.0, "largest body-rate command")
@@ -176,6 +180,7 @@ class MissionController:
         self._last_t: float | None = None
         self._last_state = self.core.state
         self.last: ControllerOutput | None = None
+        self._rig_cache: tuple[float, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] | None = None
 
     # --- inputs ---------------------------------------------------------------------------------
 
@@ -192,6 +197,17 @@ class MissionController:
         self.q_cmd = odom.q_wxyz
         self.w_cmd = np.asarray(odom.w_frd_radps, dtype=np.float64).copy()
         reset_all(self.policies)
+
+    def _rig_at(self, arm_angle_rad: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """T_body_cam, tip in body, tip in camera, tip axis in body at this arm angle (cached: the
+        arm moves rarely and the loop runs at 200 Hz)."""
+        if self._rig_cache is None or self._rig_cache[0] != arm_angle_rad:
+            a = arm_angle_rad
+            self._rig_cache = (
+                a,
+                (self.rig.T_body_cam(a), self.rig.p_tip_body(a), self.rig.p_tip_cam(), self.rig.T_body_arm(a)[:3, 0]),
+            )
+        return self._rig_cache[1]
 
     def abort(self, t_s: float, reason: str, link_ok: bool, odometry_fresh: bool) -> None:
         """The control core left the mission (hold): abort it, so a resume starts from ACQUIRE."""
@@ -229,9 +245,7 @@ class MissionController:
         if self.q_cmd is None:
             self.start(odom)
         R_wb = rot_from_quat(odom.q_wxyz)
-        T_bc = self.rig.T_body_cam(arm_angle_rad)
-        p_tip_b = self.rig.p_tip_body(arm_angle_rad)
-        p_tip_c = self.rig.p_tip_cam()
+        T_bc, p_tip_b, p_tip_c, ee_axis_b = self._rig_at(arm_angle_rad)
         p_w = np.asarray(odom.p_ned_m, dtype=np.float64)
 
         v_b = R_wb.T @ np.asarray(odom.v_ned_mps, dtype=np.float64)
@@ -291,7 +305,7 @@ class MissionController:
             n_wall_body=n_b,
             wall_distance_m=wall_d,
             down_body=down_in_body(odom.q_wxyz),
-            ee_axis_body=self.rig.T_body_arm(arm_angle_rad)[:3, 0],
+            ee_axis_body=ee_axis_b,
             standoff_override_m=mo.distance_ref_m,
             approach_speed_limit_mps=self._approach_limit(mo),
             push_mps2=self._push(mo, wall_d),

@@ -262,6 +262,9 @@ class Autopilot:
         self.servo = ServoActuator(scenario.servo)
         self.contact: WallContact | None = None  # set by attach_contact(): the tip touching the wall
         self._landing_target: tuple[float, Vec3] | None = None  # (sim time, body FRD) of the last one
+        self.setpoint_age_max_s = 0.0
+        self._setpoint_age_sum_s = 0.0
+        self._setpoint_age_n = 0
         self.step_us = self.vehicle.step_us
         self.dt_s = self.vehicle.dt_s
         self.streams = [
@@ -434,8 +437,8 @@ class Autopilot:
         return extra | {
             "tip_ned_m": [round(x, 5) for x in c.p_tip_ned_m],
             "contact_force_n": round(c.force_n, 4),
-            "touching": c.touching,
-            "in_hole": c.in_hole,
+            "touching": bool(c.touching),
+            "in_hole": bool(c.in_hole),
             "tip_lateral_error_m": round(c.lateral_error_m, 5) if math.isfinite(c.lateral_error_m) else None,
             "hole_index": c.hole_index,
         }
@@ -450,6 +453,8 @@ class Autopilot:
             "rx": dict(self.rx_counts),
             "handler_errors": self.handler_errors,
             "peers": [f"{LINK_NAMES[k[0]]}:{k[1]}/{k[2]}" for k in self.peers],
+            "setpoint_age_mean_s": round(self._setpoint_age_sum_s / max(1, self._setpoint_age_n), 4),
+            "setpoint_age_max_s": round(self.setpoint_age_max_s, 4),
         }
 
     # --- the physics step -------------------------------------------------------------------------
@@ -803,6 +808,12 @@ class Autopilot:
         if frame != mavlink.MAV_FRAME_LOCAL_NED and frame not in RELATIVE_FRAMES and frame not in BODY_FRAMES:
             self.rx_counts["SET_POSITION_TARGET_LOCAL_NED.bad_frame"] += 1
             return []
+        # How old the setpoint is on arrival, by its own stamp (the sender's estimate of our time).
+        age_s = self.t_s - msg.time_boot_ms * 1e-3
+        if -1.0 < age_s < 10.0:
+            self.setpoint_age_max_s = max(self.setpoint_age_max_s, age_s)
+            self._setpoint_age_sum_s += age_s
+            self._setpoint_age_n += 1
         mask = msg.type_mask
         p = [NAN if mask & POS_IGNORE[i] else _f(x) for i, x in enumerate((msg.x, msg.y, msg.z))]
         v = [NAN if mask & VEL_IGNORE[i] else _f(x) for i, x in enumerate((msg.vx, msg.vy, msg.vz))]

@@ -137,10 +137,10 @@ class WallContact:
             if speed > 0.0:
                 f[:2] -= cfg.friction * f_n * v_t / max(speed, FRICTION_REGULARISATION_MPS)
         self._last = ContactTruth(
-            f_n,
+            float(f_n),
             self._in_hole is not None,
-            delta > 0.0 or bool(np.any(lateral_force)),
-            lateral,
+            bool(delta > 0.0 or np.any(lateral_force)),
+            float(lateral),
             (float(tip_world[0]), float(tip_world[1]), float(tip_world[2])),
             nearest,
         )

@@ -207,6 +207,9 @@ class TrackerConfig:
     aim_cam: tuple[float, float, float] = param(
         (0.0, 0.0, 1.0), "", -1.0, 1.0, "nearest_aim: aim direction in the camera frame (e.g. the tip's ray)"
     )
+    aim_max_rad: float = param(
+        3.2, "rad", 0.0, 3.2, "nearest_aim: tracks farther than this from the aim are not followed"
+    )
     aim_hysteresis_rad: float = param(
         0.05, "rad", 0.0, 3.2, "nearest_aim: another track must be this much nearer the aim to take over"
     )
@@ -881,7 +884,13 @@ class TargetTracker:
                     p = self._p_cam(tr, pose)
                     return float(np.arccos(np.clip(p @ aim / max(float(np.linalg.norm(p)), 1e-9), -1.0, 1.0)))
 
-                best = min(confirmed, key=lambda tr: (off_aim(tr), tr.track_id))
+                near = [tr for tr in confirmed if off_aim(tr) <= self.cfg.aim_max_rad]
+                if not near:
+                    self._auto_id = None
+                    return None
+                best = min(near, key=lambda tr: (off_aim(tr), tr.track_id))
+                if auto is not None and off_aim(auto) > self.cfg.aim_max_rad:
+                    auto = None
                 # Hysteresis: the current choice keeps the target unless another is clearly nearer.
                 if auto is None or off_aim(best) < off_aim(auto) - self.cfg.aim_hysteresis_rad:
                     self._auto_id = best.track_id

@@ -5,7 +5,7 @@
 name: peg_insertion
 seed: 0
 wind:
-  gust_std_mps: 0.3              # drafts near a wall: ~0.075 m/s^2 of gust acceleration through drag
+  gust_std_mps: 0.15             # indoor drafts near a wall: ~0.04 m/s^2 of gust acceleration through drag
   gust_tau_s: 2.0
 sensors:
   camera_rate_hz: 15.0           # 15 Hz rendering keeps sim + daemon real-time on a 2-core machine

@@ -58,3 +58,18 @@ def test_friction_opposes_sliding_on_the_wall() -> None:
     wall_tip = np.array([3.0 - 0.0015 + 0.002, hole[1] + 0.1, hole[2]])
     f = c(_body_for_tip(tip_b, wall_tip), (0.0, 0.2, 0.0), LEVEL)
     assert f[1] < 0.0 and abs(f[1]) <= 0.3 * abs(f[0]) + 1e-9
+
+
+def test_the_truth_record_is_plain_json() -> None:
+    import json
+
+    from flightd.sim.autopilot import Autopilot
+
+    sc = Scenario()
+    ap = Autopilot(sc, seed=0)
+    rig = RigExtrinsics(sc.rig)
+    ap.attach_contact(WallContact(ContactConfig(), sc.scene, rig, lambda: 0.0, sc.vehicle.mass_kg))
+    ap.vehicle.contact_force(ap.vehicle.p_ned_m, (0.0, 0.0, 0.0), LEVEL)  # type: ignore[misc]
+    rec = ap.truth_record()
+    assert json.loads(json.dumps(rec))["touching"] is False
+    assert "target_true_body_m" in rec
