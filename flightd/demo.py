@@ -24,6 +24,7 @@ from typing import Any
 from flightd.harness import GcsObserver, SitlPorts, read_truth, start_daemon, start_sim
 
 DEMO_TIMEOUT_S = 420.0  # wall-clock cap on one run at speed 1
+ABORT_GIVE_UP_S = 10.0  # an aborted mission hovering this long (nobody re-engages): the run has failed
 CONTACT_HOLD_S = 10.0  # the tip seated in the hole this long is a success (thesis 4.3)
 DEFAULT_SCENARIO = "profiles/scenarios/peg_insertion.yaml"
 DEFAULT_PROFILE = "profiles/sitl_mission.yaml"
@@ -64,6 +65,7 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
 
         say(f"sim up (offboard {ports.offboard}, gcs {ports.gcs}, sensors {sensor_port}); daemon starting")
         seen = 0
+        abort_wall_s: float | None = None
         deadline = time.monotonic() + DEMO_TIMEOUT_S / max(1.0, speed)
         while time.monotonic() < deadline:
             for e in daemon.events[seen:]:
@@ -76,6 +78,14 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
             states = daemon.find("control state")
             if any(d.get("mode") == "done" for d in states) and not gcs.armed and gcs.heartbeats > 0:
                 break
+            aborts = [d for d in daemon.find("mission state") if d.get("state") in ("abort", "acquire")]
+            if aborts and aborts[-1].get("state") == "abort":
+                abort_wall_s = abort_wall_s if abort_wall_s is not None else time.monotonic()
+                if time.monotonic() - abort_wall_s > ABORT_GIVE_UP_S / max(1.0, speed):
+                    reason = f"mission aborted: {aborts[-1].get('reason', '')}"
+                    break
+            else:
+                abort_wall_s = None
             holds = [d for d in states if d.get("mode") == "hold"]
             if holds:
                 reason = f"control hold: {holds[0].get('reason', '')}"
