@@ -20,8 +20,11 @@ from flightd.vo.learned import (
 )
 
 SPEC = PreprocessSpec()
-ROT_ERR_MEAN_MAX_DEG = 1.5  # shipped-model bounds, see test_shipped_model_predicts_rendered_motion
+# shipped-model bounds (test_shipped_model_predicts_rendered_motion): mean per-pair errors
+ROT_ERR_MEAN_MAX_DEG = 1.0
 T_ERR_MEAN_MAX_M = 0.03
+ROT_VS_NO_MOTION_MAX = 0.6
+T_VS_NO_MOTION_MAX = 0.85
 
 
 def _frame_arrays(h: int = 96, w: int = 128, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -148,49 +151,55 @@ def test_shipped_model_path_is_in_the_package() -> None:
 # ---------------------------------------------------------------- shipped models on rendered motion
 
 
-def _rendered_sequence(n: int = 16) -> tuple[list, object]:
+def _rendered_sequences(n: int = 16, seeds: tuple[int, ...] = (7, 8, 9)) -> tuple[list[list], object]:
     from flightd.vo import synth
     from flightd.vo.dataset import SEVEN_SCENES
 
     intr = SEVEN_SCENES.scaled(0.5)  # 320 x 240, as the training renders
     scene = synth.RoomScene(4242)  # a room seed that neither training (1000+) nor validation (9000+) uses
-    poses = synth.random_trajectory(np.random.default_rng(7), n, 30.0, scene=scene)
-    return list(synth.render_sequence(scene, poses, intr)), intr
+    seqs = []
+    for seed in seeds:
+        poses = synth.random_trajectory(np.random.default_rng(seed), n, 30.0, scene=scene)
+        seqs.append(list(synth.render_sequence(scene, poses, intr)))
+    return seqs, intr
 
 
 @pytest.fixture(scope="module")
-def rendered() -> tuple[list, object]:
-    return _rendered_sequence()
+def rendered() -> tuple[list[list], object]:
+    return _rendered_sequences()
 
 
 @pytest.mark.parametrize(("path", "name"), [(MODEL_AUG_PATH, "learned"), (MODEL_NOAUG_PATH, "learned_no_aug")])
-def test_shipped_model_predicts_rendered_motion(path: Path, name: str, rendered: tuple[list, object]) -> None:
+def test_shipped_model_predicts_rendered_motion(path: Path, name: str, rendered: tuple[list[list], object]) -> None:
     from flightd.vo.estimator import RelativePoseEstimator
     from flightd.vo.poses import relative_pose, rotation_angle_rad
 
-    frames, intr = rendered
+    seqs, intr = rendered
     odo = LearnedOdometry(path)
     assert isinstance(odo, RelativePoseEstimator) and odo.name == name
     rot_err, t_err, rot_true, t_true = [], [], [], []
-    for a, b in itertools.pairwise(frames):
-        rp = odo.estimate(a, b, intr)
-        assert rp.ok and rp.inliers == 0
-        assert rp.covariance_6x6 is not None and rp.covariance_6x6.shape == (6, 6)
-        T_true = relative_pose(a.T_world_cam, b.T_world_cam)
-        E = np.linalg.inv(T_true) @ rp.T_prev_curr
-        rot_err.append(np.degrees(rotation_angle_rad(E)))
-        t_err.append(float(np.linalg.norm(rp.T_prev_curr[:3, 3] - T_true[:3, 3])))
-        rot_true.append(np.degrees(rotation_angle_rad(T_true)))
-        t_true.append(float(np.linalg.norm(T_true[:3, 3])))
-    # bounds ~3x the validation means (tools/train_vo_net.py, sidecar "val"), and well below what
-    # predicting "no motion" gives on this sequence, so an untrained or broken model fails
+    for frames in seqs:
+        odo.reset()
+        for a, b in itertools.pairwise(frames):
+            rp = odo.estimate(a, b, intr)
+            assert rp.ok and rp.inliers == 0
+            assert rp.covariance_6x6 is not None and rp.covariance_6x6.shape == (6, 6)
+            T_true = relative_pose(a.T_world_cam, b.T_world_cam)
+            rot_err.append(np.degrees(rotation_angle_rad(np.linalg.inv(T_true) @ rp.T_prev_curr)))
+            t_err.append(float(np.linalg.norm(rp.T_prev_curr[:3, 3] - T_true[:3, 3])))
+            rot_true.append(np.degrees(rotation_angle_rad(T_true)))  # error of predicting "no motion"
+            t_true.append(float(np.linalg.norm(T_true[:3, 3])))
+    # Absolute bounds ~2x what the shipped models give here, and relative ones against predicting
+    # "no motion" (an untrained or broken model lands at ~1x): the models are weak (see the sidecar's
+    # "val"), so the relative bounds are what makes this test able to fail.
     assert np.mean(rot_err) < ROT_ERR_MEAN_MAX_DEG, (np.mean(rot_err), np.mean(rot_true))
     assert np.mean(t_err) < T_ERR_MEAN_MAX_M, (np.mean(t_err), np.mean(t_true))
-    assert np.mean(t_err) < 0.6 * np.mean(t_true)
+    assert np.mean(rot_err) < ROT_VS_NO_MOTION_MAX * np.mean(rot_true), (np.mean(rot_err), np.mean(rot_true))
+    assert np.mean(t_err) < T_VS_NO_MOTION_MAX * np.mean(t_true), (np.mean(t_err), np.mean(t_true))
 
 
-def test_reset_zeroes_the_lstm_state(rendered: tuple[list, object]) -> None:
-    frames, intr = rendered
+def test_reset_zeroes_the_lstm_state(rendered: tuple[list[list], object]) -> None:
+    (frames, *_), intr = rendered
     odo = LearnedOdometry(MODEL_AUG_PATH)
     h, c = odo.state
     assert not h.any() and not c.any()
@@ -205,10 +214,10 @@ def test_reset_zeroes_the_lstm_state(rendered: tuple[list, object]) -> None:
     np.testing.assert_allclose(again.T_prev_curr, first.T_prev_curr, atol=1e-6)
 
 
-def test_blank_depth_gives_not_ok_and_bad_frame_raises(rendered: tuple[list, object]) -> None:
+def test_blank_depth_gives_not_ok_and_bad_frame_raises(rendered: tuple[list[list], object]) -> None:
     from flightd.vo.dataset import RgbdFrame
 
-    frames, intr = rendered
+    (frames, *_), intr = rendered
     odo = LearnedOdometry(MODEL_AUG_PATH)
     a = frames[0]
     blank = RgbdFrame(1, a.color, np.full_like(a.depth_mm, 65535), a.T_world_cam)
