@@ -34,6 +34,7 @@ import struct
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -219,7 +220,7 @@ def _read_depth(path: Path) -> NDArray[np.uint16]:
         raise DatasetError(f"{path}: cannot decode depth PNG")
     if img.dtype != np.uint16 or img.ndim != 2:
         raise DatasetError(f"{path}: depth must be single-channel uint16, is {img.dtype} shape {img.shape}")
-    return img
+    return cast(NDArray[np.uint16], img)
 
 
 class Sequence:
@@ -312,6 +313,18 @@ class Sequence:
         for j in range(len(self)):
             yield self[j]
 
+    def color(self, i: int) -> NDArray[np.uint8]:
+        """Colour of the i-th frame only, uint8 RGB (H,W,3) (no depth decode)."""
+        return _read_color(self.color_path(i))
+
+    def depth_mm(self, i: int) -> NDArray[np.uint16]:
+        """Depth of the i-th frame only, uint16 mm (H,W) (no colour decode)."""
+        return _read_depth(self.depth_path(i))
+
+    def pose(self, i: int) -> NDArray[np.float64]:
+        """T_world_cam of the i-th frame (4,4)."""
+        return self._poses[self._position(i)].copy()
+
     def poses(self) -> NDArray[np.float64]:
         """(N,4,4) T_world_cam of every frame (read and validated on open; no PNG is decoded)."""
         return self._poses.copy()
@@ -340,7 +353,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _encode_png(img: NDArray[np.generic], what: str) -> bytes:
+def _encode_png(img: np.ndarray, what: str) -> bytes:
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise DatasetError(f"{what}: PNG encoding failed")
