@@ -333,8 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--augment", choices=("mbda+sliding", "none"), default="mbda+sliding")
     ap.add_argument("--seed", type=int, default=0, help="torch / numpy seed for sampling and init")
     ap.add_argument("--data-seed", type=int, default=0, help="seed of rooms and trajectories")
-    ap.add_argument("--train-rooms", type=int, default=40)
-    ap.add_argument("--seqs-per-room", type=int, default=3)
+    ap.add_argument("--train-rooms", type=int, default=100)
+    ap.add_argument("--seqs-per-room", type=int, default=2)
     ap.add_argument("--val-seqs", type=int, default=3)
     ap.add_argument("--frames", type=int, default=30, help="frames per training sequence")
     ap.add_argument(
