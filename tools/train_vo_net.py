@@ -4,10 +4,15 @@
     nice -n 10 .venv/bin/python tools/train_vo_net.py --augment none           # -> vo_net_noaug.onnx + .json
     .venv/bin/python tools/train_vo_net.py --steps 20 --out /tmp/x.onnx         # smoke run
 
-Data (deterministic from --data-seed; rendered once and cached as .npz under --cache-dir): training and
-validation sequences of `flightd.vo.synth.RoomScene` rooms (different room seeds for train and val)
-along `random_trajectory` camera paths, rendered at --render-width x 3/4 and encoded at the network's
-96 x 128 input with `flightd.vo.learned.preprocess_frame` (the function the runtime uses).
+Data (deterministic from --data-seed; the encoded training set is cached as .npz under --cache-dir):
+--train-rooms (100) `flightd.vo.synth.RoomScene` rooms (seeds 1000+, size 5-10 x 4-8 x 2.6-3.6 m,
+0-4 crates, 0-2 pillars) with --seqs-per-room (2) `random_trajectory` flights of --frames (30) at
+30 fps each (0.2-1.2 m/s, yaw rate <= 0.6 rad/s), exposure gain 0.7-1.3, Kinect-like depth noise and
+2 % dropouts; validation: --val-seqs (3) other rooms (seeds 9000+) x --val-frames (120). Frames are
+rendered at 320 x 240 and encoded at the network's 96 x 128 input with
+`flightd.vo.learned.preprocess_frame` (the function the runtime uses). Many short flights rather
+than a few long ones: on 40 x 100-frame flights the net memorised each flight's velocity from its
+appearance (train 0.9 cm vs held-out 2.6 cm, worse than predicting no motion).
 
 Samples are index arrays into a sequence (k + 1 frames -> k pairs, label of each pair T_prev_curr =
 inv(T_world_prev) T_world_curr):
@@ -18,6 +23,8 @@ inv(T_world_prev) T_world_curr):
   masked sequences into overlapping windows of 4-10 frames (paper Fig. 2). Each batch holds windows
   of one length (the LSTM unroll), drawn with probability proportional to how many there are.
 Both arms get the same number of optimisation steps and batch size, so they differ only in data.
+In both, each sample is also mirrored left-right and / or played backwards with probability 1/2
+(--flip-reverse; labels transformed exactly), which breaks the appearance -> velocity shortcut.
 
 Network and loss: tools/vo_net.py (VbPET-style: residual CNN, ACMix, SPP 4/2/1, LSTM, FC), loss
 ||t - t*|| + beta ||q - q*|| with beta = 3 (see `vo_net.pose_loss`; the paper gives no loss).
