@@ -7,6 +7,11 @@ tools/bench.py perception [--json] [--repeats N] [--model PATH]
     and 640 input (the shipped model when it matches, else a YOLOv8n-shaped stand-in), fusion_ms for
     a 640x480 ToF cloud rendered by the scene, normal_ms (plane fit), and pipeline_hz of the whole
     chain at the default profile (blob detector + full fusion + 3D lift, one core).
+tools/bench.py tracking [--json] [--seconds S] [--update M]
+    the target estimator on a synthetic hover 1.5 m from the wall: odometry at 200 Hz, a detection
+    batch (1 true + 8 outliers) at 10 Hz. Median us per odometry sample (on_odometry + predict,
+    odom_us), per detection batch (detect_us), the longest single call of either (max_call_us,
+    track initialisation included) and the median of the mission controller's step (mission_us).
 tools/bench.py loop [...]      the 200 Hz control-loop period benchmark (tools/bench_loop.py)
 tools/bench.py link [...]      MAVLink loopback throughput (tools/bench_link.py)
 """
@@ -124,6 +129,72 @@ def perception(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def tracking(args: argparse.Namespace) -> dict[str, Any]:
+    import math
+
+    import numpy as np
+
+    from flightd.control.limits import Limits
+    from flightd.control.policies import PoliciesConfig
+    from flightd.mission.controller import MissionController
+    from flightd.mission.core import MissionCommand, MissionCommandKind, MissionConfig
+    from flightd.msgs import Detections3D, Odometry, TargetPoint, WallPlane
+    from flightd.perception.extrinsics import RigExtrinsics, apply_T, inv_T
+    from flightd.tracking.core import TargetTracker, TrackerConfig
+
+    rng = np.random.default_rng(args.seed)
+    rig = RigExtrinsics()
+    T_bc = rig.T_body_cam(0.0)
+    T_cb = inv_T(T_bc)
+    cfg = TrackerConfig(update=args.update, max_tracks=16) if args.update else TrackerConfig(max_tracks=16)
+    tracker = TargetTracker(cfg)
+    hole_w = np.array([1.5, 0.0, -1.5])
+    outliers_w = np.column_stack(
+        [np.full(8, 1.5), rng.uniform(-0.8, 0.8, 8), -1.5 + rng.uniform(-0.6, 0.6, 8)]
+    )
+    odom_us: list[float] = []
+    detect_us: list[float] = []
+    mission_us: list[float] = []
+    ctrl = MissionController(MissionConfig(), PoliciesConfig(), rig, Limits(3.0, 1.0, math.radians(30), 10.0))
+    n = int(args.seconds * 200)
+    fid = 0
+    for k in range(n):
+        t = k / 200.0
+        p = (0.05 * math.sin(0.7 * t), 0.05 * math.sin(0.5 * t), -1.5 + 0.03 * math.sin(0.9 * t))
+        odo = Odometry(t, p, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        t0 = time.perf_counter()
+        tracker.on_odometry(odo)
+        est = tracker.predict(t)
+        odom_us.append((time.perf_counter() - t0) * 1e6)
+        if k % 20 == 0:
+            pts = []
+            for q in (hole_w + rng.normal(0, 0.005, 3), *outliers_w):
+                pc = apply_T(T_cb, q - np.asarray(p))
+                pts.append(TargetPoint(tuple(pc), True, 0.0, 0.0, 1.0))
+            t0 = time.perf_counter()
+            tracker.on_detections(Detections3D(t, fid, tuple(pts)), T_bc)
+            detect_us.append((time.perf_counter() - t0) * 1e6)
+            fid += 1
+            ctrl.on_plane(WallPlane(t, (0.0, 0.0, -1.0), 1.5 - 0.45 - p[0], 0.9, True), 0.0)
+        if k % 4 == 0:
+            cmds = (MissionCommand(MissionCommandKind.ENGAGE),) if k == 0 else ()
+            t0 = time.perf_counter()
+            ctrl.step(t, odo, est, 0.0, 0.0, True, cmds)
+            mission_us.append((time.perf_counter() - t0) * 1e6)
+    return {
+        "update": cfg.update,
+        "odom_us": round(statistics.median(odom_us), 2),
+        "detect_us": round(statistics.median(detect_us), 2),
+        "max_call_us": round(max(max(odom_us), max(detect_us)), 1),
+        "odom_p99_us": round(float(np.percentile(odom_us, 99)), 2),
+        "detect_p99_us": round(float(np.percentile(detect_us, 99)), 2),
+        "mission_us": round(statistics.median(mission_us), 1),
+        "odometry_samples": len(odom_us),
+        "detection_batches": len(detect_us),
+        "tracks": tracker.status().tracks,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in ("loop", "link"):
@@ -131,7 +202,9 @@ def main(argv: list[str] | None = None) -> int:
         runpy.run_path(str(ROOT / "tools" / f"bench_{argv[0]}.py"), run_name="__main__")
         return 0
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=("perception", "loop", "link"))
+    ap.add_argument("what", choices=("perception", "tracking", "loop", "link"))
+    ap.add_argument("--seconds", type=float, default=30.0, help="tracking: simulated seconds")
+    ap.add_argument("--update", default=None, help="tracking: update method (default: the profile default)")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--model", default=None, help="ONNX detector to time (default: the shipped model)")
@@ -140,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     from flightd.log import configure_logging
 
     configure_logging("warning")
-    res = perception(args)
+    res = tracking(args) if args.what == "tracking" else perception(args)
     if args.json:
         print(json.dumps(res))
     else:

@@ -292,3 +292,14 @@ def test_describe_flattens_sections_with_metadata() -> None:
     )
     assert rows["control.tags"]["default"] == []
     assert "control.limits" not in rows and "control" not in rows
+
+
+def test_vector_fields_are_range_checked_per_component() -> None:
+    from flightd.schema import check_fields
+    from flightd.tracking.core import TrackerConfig
+
+    check_fields(TrackerConfig(aim_cam=(0.0, 0.1, 0.99)), "tracking")
+    with pytest.raises(ConfigError, match=r"tracking\.aim_cam\[2\] must be in \[-1, 1\]"):
+        check_fields(TrackerConfig(aim_cam=(0.0, 0.1, 1.5)), "tracking")
+    with pytest.raises(ConfigError, match=r"aim_cam\[0\] must be a finite number"):
+        check_fields(TrackerConfig(aim_cam=(float("nan"), 0.0, 1.0)), "tracking")

@@ -538,3 +538,41 @@ def test_never_raises_on_garbage_and_outputs_are_finite_or_flagged(pts, t_det, t
         assert all(math.isfinite(c) for v in vecs for c in v)
     else:
         assert all(math.isnan(c) for v in vecs for c in v) and est.track_id == -1
+
+
+# --- selection: nearest the aim ------------------------------------------------------------------------
+
+
+def _two_targets_tracked(selection: str, **kw) -> tuple[TargetTracker, np.ndarray, np.ndarray]:
+    # An off-axis spot (0.5 m aside) first, then the one straight ahead: first_confirmed keeps the
+    # first; nearest_aim follows what the camera points at.
+    aside = target_ahead(1.5, HOVER, offset_ey_m=0.5)
+    ahead = target_ahead(1.5, HOVER)
+    det = DetectorModel(tp_rate=1.0, outliers_per_frame=0.0, rng=np.random.default_rng(5))
+    tr = TargetTracker(TrackerConfig(init_window_s=0.5, selection=selection, **kw))
+    run(tr, HOVER, 1.0, lambda t, i: det.frame(t, i, HOVER, [aside]))
+    run(tr, HOVER, 2.0, lambda t, i: det.frame(t, i, HOVER, [aside, ahead]), t0_s=1.005)
+    return tr, aside, ahead
+
+
+def test_first_confirmed_keeps_the_first_target_and_nearest_aim_takes_the_one_ahead():
+    tr, aside, _ = _two_targets_tracked("first_confirmed")
+    assert err_m(tr.predict(3.0).p_world_ned_m, aside) < 0.03
+    tr, _, ahead = _two_targets_tracked("nearest_aim")
+    assert tr.status().confirmed_tracks == 2
+    assert err_m(tr.predict(3.0).p_world_ned_m, ahead) < 0.03
+
+
+def test_nearest_aim_ignores_targets_beyond_the_aim_cone():
+    aside = target_ahead(1.5, HOVER, offset_ey_m=0.5)  # ~18 deg off the optical axis
+    det = DetectorModel(tp_rate=1.0, outliers_per_frame=0.0, rng=np.random.default_rng(5))
+    tr = TargetTracker(TrackerConfig(init_window_s=0.5, selection="nearest_aim", aim_max_rad=0.2))
+    run(tr, HOVER, 2.0, lambda t, i: det.frame(t, i, HOVER, [aside]))
+    assert tr.status().confirmed_tracks == 1
+    assert not tr.predict(2.0).valid  # confirmed, but not what the vehicle points at
+
+
+def test_nearest_aim_hysteresis_keeps_the_choice_against_a_marginally_nearer_one():
+    tr, _, ahead = _two_targets_tracked("nearest_aim", aim_hysteresis_rad=3.0)
+    # with a hysteresis wider than any angle the first choice (the one aside) is kept
+    assert err_m(tr.predict(3.0).p_world_ned_m, ahead) > 0.3

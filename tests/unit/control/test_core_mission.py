@@ -1,0 +1,66 @@
+"""The control core flying a `mission` plan step through the mission controller: engage by the
+plan, operator commands reaching the mission, and the mission aborted when the core holds."""
+
+from __future__ import annotations
+
+from flightd.control.core import ControlCore
+from flightd.control.plan import PlanStep
+from flightd.control.policies import PoliciesConfig
+from flightd.mission.controller import MissionController
+from flightd.mission.core import MissionConfig, MissionState
+from flightd.msgs import ControlMode, OperatorCommand, OperatorCommandKind
+from flightd.perception.extrinsics import RigExtrinsics
+
+from .test_core import LIMITS, FakeAutopilot, cfg, drive
+
+K = OperatorCommandKind
+
+
+def core_with_mission(**mission_kw) -> ControlCore:
+    mission = MissionController(MissionConfig(**mission_kw), PoliciesConfig(), RigExtrinsics(), LIMITS)
+    return ControlCore(cfg(), [PlanStep("mission"), PlanStep("land")], mission)
+
+
+def test_the_plan_engages_the_mission_and_its_setpoints_fly():
+    core = core_with_mission()
+    res = drive(core, FakeAutopilot(), 0.0, 1.5)
+    outs = [r.mission for r in res if r.mission is not None]
+    assert outs, "the mission never stepped"
+    assert outs[0].mission.state is MissionState.ACQUIRE  # the plan step is the engage
+    assert all(r.setpoint is not None for r in res if r.state.mode is ControlMode.ACTIVE)
+    # solved at mission_control.rate_hz (50), not on every 200 Hz odometry sample
+    assert 45 <= len(outs) <= 55  # 1 s of mission (it starts after the 0.5 s offboard entry)
+
+
+def test_operator_commands_reach_the_mission_and_abort_backs_off_instead_of_holding():
+    core = core_with_mission()
+    cmds = {
+        1.0: OperatorCommand(1.0, K.SET_STANDOFF, extra={"standoff_m": 0.8}),
+        1.2: OperatorCommand(1.2, K.MANUAL_DISTANCE, extra={"manual": 1.0, "distance_rate_mps": 0.05}),
+        1.5: OperatorCommand(1.5, K.HOLD, source="console"),
+    }
+    res = drive(core, FakeAutopilot(), 0.0, 2.0, commands=cmds)
+    last = next(r.mission for r in reversed(res) if r.mission is not None)
+    assert last.mission.standoff_m == 0.8
+    assert last.mission.manual_distance and core.manual_rate_mps == 0.05
+    assert last.mission.state is MissionState.ABORT  # the mission backs off ...
+    assert res[-1].state.mode is ControlMode.ACTIVE  # ... and the core keeps flying it
+
+
+def test_the_core_holding_aborts_the_mission_so_a_resume_starts_from_acquire():
+    core = core_with_mission()
+    ap = FakeAutopilot()
+    drive(core, ap, 0.0, 1.0)
+    assert core.mission is not None and core.mission.core.state is MissionState.ACQUIRE
+    drive(core, ap, 1.0, 1.2, link_ok=False)
+    assert core.mode is ControlMode.HOLD
+    assert core.mission.core.state is MissionState.ABORT
+    res = drive(core, ap, 1.2, 3.0, commands={1.3: OperatorCommand(1.3, K.ENGAGE)})
+    states = [r.mission.mission.state for r in res if r.mission is not None]
+    assert states and states[-1] is MissionState.ACQUIRE
+
+
+def test_mission_commands_without_a_mission_controller_are_refused_with_a_reason():
+    core = ControlCore(cfg(), [PlanStep("hold", duration_s=5.0)])
+    res = drive(core, FakeAutopilot(), 0.0, 0.5, commands={0.2: OperatorCommand(0.2, K.SELECT_TARGET)})
+    assert any("refused: no mission controller" in r.state.reason for r in res)

@@ -1,0 +1,53 @@
+"""`flightd demo`'s scoring of a run from the simulator's truth log and the mission transitions."""
+
+from __future__ import annotations
+
+from flightd.demo import evaluate
+
+
+def rows(seated_from: float, seated_to: float, t_end: float = 30.0, err_m: float = 0.002) -> list[dict]:
+    out = []
+    for i in range(int(t_end * 20) + 1):
+        t = i / 20.0
+        seated = seated_from <= t <= seated_to
+        out.append(
+            {
+                "t_s": t,
+                "p_ned_m": [2.0, 0.0, -1.5],
+                "armed": True,
+                "in_hole": seated,
+                "touching": seated,
+                "tip_lateral_error_m": err_m if seated else 0.05,
+                "target_true_body_m": [1.0, 0.0, 0.0],
+                "target_est_body_m": [1.01, 0.0, 0.0] if t < 25 else [1.0, 0.5, 0.0],  # a distractor last
+            }
+        )
+    return out
+
+
+MISSION = [
+    {"t_s": 1.0, "state": "acquire"},
+    {"t_s": 4.0, "state": "align"},
+    {"t_s": 8.0, "state": "approach"},
+    {"t_s": 12.0, "state": "contact"},
+    {"t_s": 13.0, "state": "hold"},
+]
+
+
+def test_a_seated_tip_for_ten_seconds_is_a_success_with_its_error() -> None:
+    out = evaluate(rows(12.0, 23.0), MISSION)
+    assert out["success"] and out["contact_hold_s"] == 11.0
+    assert out["ee_error_mm"] == 2.0
+    assert out["time_to_contact_s"] == 11.0 and out["aborts"] == 0
+    # the tracker error counts while it follows the hole; the distractor shows in the selection rate
+    assert out["tracker_error_cm"] == 1.0
+    assert 0.8 < out["target_selected_fraction"] < 0.85
+
+
+def test_a_short_seat_or_none_fails_with_the_reason() -> None:
+    short = evaluate(rows(12.0, 18.0), MISSION)
+    assert not short["success"] and "6.0 s only" in short["why_not"]
+    never = evaluate(rows(99.0, 99.0), MISSION + [{"t_s": 14.0, "state": "abort", "reason": "target_lost"}])
+    assert not never["success"] and never["aborts"] == 1
+    assert never["why_not"] == "touched, but the tip never sat in the hole"
+    assert never["contact_hold_s"] == 0.0
