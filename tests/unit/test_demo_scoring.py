@@ -47,7 +47,7 @@ def test_a_seated_tip_for_ten_seconds_is_a_success_with_its_error() -> None:
 def test_a_short_seat_or_none_fails_with_the_reason() -> None:
     short = evaluate(rows(12.0, 18.0), MISSION)
     assert not short["success"] and "6.0 s only" in short["why_not"]
-    never = evaluate(rows(99.0, 99.0), MISSION + [{"t_s": 14.0, "state": "abort", "reason": "target_lost"}])
+    never = evaluate(rows(99.0, 99.0), [*MISSION, {"t_s": 14.0, "state": "abort", "reason": "target_lost"}])
     assert not never["success"] and never["aborts"] == 1
     assert never["why_not"] == "touched, but the tip never sat in the hole"
     assert never["contact_hold_s"] == 0.0
