@@ -40,7 +40,7 @@ MISSION_EVENTS = (
 )
 NEAR_M = 1.0  # tracker error "within 1 m" of the camera
 FAR_BAND_M = (2.5, 3.5)  # and "at 3 m"
-ON_TARGET_M = 0.3  # an estimate this close to the true hole is following it (else: a distractor)
+ON_TARGET_M = 0.1  # an estimate this close to the true hole is following it (else: a distractor)
 
 
 async def one_run(seed: int, speed: float, scenario: str | None, profile: str, quiet: bool) -> dict[str, Any]:

@@ -20,10 +20,11 @@ perception:
     method: fusion
   tracking:
     max_tracks: 16
-    # Follow the confirmed track nearest the tip's ray (where the vehicle is pointed), not the first
-    # one confirmed: the wall has hole-like distractors. The tip rides 6 cm below the camera, 55 cm ahead.
+    # Follow the confirmed track nearest the optical axis (where the vehicle is pointed), not the
+    # first one confirmed: the wall has hole-like distractors. (Not the tip's ray: it dips 6 deg below
+    # the axis, towards spots well below a hole that is level with the vehicle.)
     selection: nearest_aim
-    aim_cam: [0.0, 0.108, 0.994]
+    aim_cam: [0.0, 0.0, 1.0]
     aim_max_rad: 0.25                # ~14 deg: a spot farther off the aim is not what we are pointed at
 operator:
   enabled: true

@@ -19,7 +19,7 @@ def rows(seated_from: float, seated_to: float, t_end: float = 30.0, err_m: float
                 "touching": seated,
                 "tip_lateral_error_m": err_m if seated else 0.05,
                 "target_true_body_m": [1.0, 0.0, 0.0],
-                "target_est_body_m": [1.01, 0.0, 0.0] if t < 25 else [1.0, 0.5, 0.0],  # a distractor last
+                "target_est_body_m": [1.01, 0.0, 0.0] if t < 25 else [1.0, 0.25, 0.0],  # a distractor last
             }
         )
     return out
