@@ -35,6 +35,7 @@ import collections
 import contextlib
 import dataclasses
 import inspect
+import math
 import struct
 import time
 from collections.abc import Callable, Mapping
@@ -47,7 +48,8 @@ from flightd.link.signing import SigningConfig, UnsignedPolicy
 from flightd.link.transport import Transport, make_transport
 from flightd.link.url import parse_url
 from flightd.log import get_logger
-from flightd.msgs import ControlMode, ControlState, Detections, Odometry, OperatorCommand
+from flightd.mission.core import MissionState
+from flightd.msgs import ControlMode, ControlState, Detections, MissionStatus, Odometry, OperatorCommand
 from flightd.operator.commands import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
@@ -68,6 +70,7 @@ from flightd.operator.tunnel import (
     encode_body,
 )
 from flightd.record.mcap_log import to_jsonable
+from flightd.tracking.core import TrackEstimate
 
 log = get_logger("flightd.operator")
 
@@ -122,6 +125,9 @@ class OperatorServerConfig:
     telemetry_rate_hz: float = 4.0
 
 
+MISSION_STATE_INDEX = {str(m): i for i, m in enumerate(MissionState)}  # telemetry "msn_state"
+
+
 def mode_index(mode: ControlMode) -> int:
     """HEARTBEAT custom_mode for a control mode."""
     return CONTROL_MODES.index(mode)
@@ -156,6 +162,8 @@ class OperatorServer:
         self.commands = bus.queue("operator_commands")
         self.t_state = bus.topic("control_state", ControlState)
         self.t_odometry = bus.topic("odometry", Odometry)
+        self.t_mission = bus.topic("mission_status", MissionStatus)
+        self.t_target = bus.topic("target_estimate", TrackEstimate)
         self.t_detections = bus.topic("detections", Detections)
         signing = config.signing
         if signing is not None:
@@ -262,6 +270,20 @@ class OperatorServer:
         if det is not None:
             out["det_n"] = float(len(det.items))
             out["det_ms"] = det.latency_s * 1000.0
+        # The mission and the selected target (NAMED_VALUE_FLOAT names are at most 10 characters).
+        ms = self.t_mission.latest()
+        if ms is not None:
+            out["msn_state"] = float(MISSION_STATE_INDEX.get(ms.state, -1))
+            if math.isfinite(ms.wall_distance_m):
+                out["wall_d_m"] = ms.wall_distance_m
+            if math.isfinite(ms.align_error_m):
+                out["align_m"] = ms.align_error_m
+            out["dist_ref_m"] = ms.distance_ref_m
+            out["contact"] = 1.0 if ms.contact else 0.0
+        tgt = self.t_target.latest()
+        if tgt is not None and tgt.valid:
+            out["tgt_id"] = float(tgt.track_id)
+            out["tgt_x_m"], out["tgt_y_m"], out["tgt_z_m"] = tgt.p_body_frd_m
         return out
 
     def send_telemetry(self) -> None:

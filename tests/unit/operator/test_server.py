@@ -336,3 +336,28 @@ async def test_mavftp_requests_are_refused_at_once(station: tuple[GroundStation,
         assert (seq, session, opcode, size, req_opcode) == (8, 3, 129, 1, 4)
         assert reply.payload[12] == 10  # FileNotFound
         assert (reply.target_system, reply.target_component) == (255, 190)
+
+
+def test_telemetry_carries_the_mission_and_the_selected_target() -> None:
+    import math
+
+    from flightd.msgs import MissionStatus
+    from flightd.tracking.core import TargetState, TrackEstimate
+
+    bus = Bus()
+    server = OperatorServer(OperatorServerConfig("udpin:127.0.0.1:0", SYSID), ParamTable(Profile()), bus, lambda: 1.0)
+    assert "msn_state" not in server.telemetry()
+    bus.topic("mission_status", MissionStatus).publish(
+        MissionStatus(1.0, "approach", "aligned", "contact", 0.42, 0.003, 0.4, False, False, 1.0, 7)
+    )
+    bus.topic("target_estimate", TrackEstimate).publish(
+        TrackEstimate(
+            1.0, 7, True, TargetState.FOUND, True, True, (3.0, 0.0, -1.5), (1.0, 0.02, 0.01),
+            (0.02, 0.01, 1.0), (0.0, 0.0, 0.0), (1e-4,) * 3, 1.0, True, 30, 0.9,
+        )
+    )
+    tm = server.telemetry()
+    assert tm["msn_state"] == 3.0  # idle, acquire, align, approach
+    assert math.isclose(tm["wall_d_m"], 0.42) and math.isclose(tm["align_m"], 0.003)
+    assert tm["tgt_id"] == 7.0 and tm["tgt_x_m"] == 1.0
+    assert all(len(k) <= 10 for k in tm)  # NAMED_VALUE_FLOAT name length
