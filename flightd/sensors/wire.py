@@ -36,6 +36,7 @@ class FrameKind(enum.IntEnum):
     RGB = 1
     TOF = 2
     DEPTH = 3  # depth image (uint16 mm or float32 m)
+    RGBD = 4  # registered colour + depth for vision odometry: uint8 (H, W, 5), see pack_rgbd
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -138,3 +139,29 @@ class FrameDecoder:
             del self._buf[:total]
             self.frames += 1
             return WireFrame(FrameKind(kind), frame_id, t_s, arr, extra)
+
+
+def pack_rgbd(color: np.ndarray, depth_mm: np.ndarray) -> np.ndarray:
+    """One RGBD frame as uint8 (H, W, 5): RGB bytes, then the uint16 depth (mm) as 2 little-endian bytes.
+
+    One array keeps colour and depth of a capture together on the wire (one frame id, one time).
+    """
+    if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
+        raise ValueError(f"pack_rgbd: color must be uint8 (H, W, 3), is {color.dtype} {color.shape}")
+    if depth_mm.dtype != np.uint16 or depth_mm.shape != color.shape[:2]:
+        raise ValueError(f"pack_rgbd: depth must be uint16 {color.shape[:2]}, is {depth_mm.dtype} {depth_mm.shape}")
+    out = np.empty((*color.shape[:2], 5), np.uint8)
+    out[..., :3] = color
+    out[..., 3:] = depth_mm.astype("<u2", copy=False).view(np.uint8).reshape(*color.shape[:2], 2)
+    return out
+
+
+def unpack_rgbd(array: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(color uint8 (H, W, 3), depth uint16 mm (H, W)) from `pack_rgbd`'s layout; None when malformed."""
+    if not (isinstance(array, np.ndarray) and array.dtype == np.uint8 and array.ndim == 3 and array.shape[2] == 5):
+        return None
+    if array.shape[0] == 0 or array.shape[1] == 0:
+        return None
+    color = np.ascontiguousarray(array[..., :3])
+    depth = np.ascontiguousarray(array[..., 3:]).view("<u2").reshape(array.shape[:2]).astype(np.uint16, copy=False)
+    return color, depth

@@ -76,6 +76,7 @@ from flightd.sim.vehicle import (
     q_to_euler,
     q_yaw,
 )
+from flightd.sim.vision_fusion import VisionFusion
 
 log = get_logger("flightd.sim.autopilot")
 
@@ -260,6 +261,10 @@ class Autopilot:
         self.seed = scenario.seed if seed is None else seed
         self.vehicle = Vehicle(scenario.vehicle, scenario.wind, scenario.odometry, self.seed, contact_force)
         self.servo = ServoActuator(scenario.servo)
+        self.vision: VisionFusion | None = None  # GPS-denied: position from the companion's vision
+        if scenario.odometry.source == "vision":
+            self.vision = VisionFusion(scenario.odometry.vision_timeout_s, scenario.odometry.vision_gain)
+            self.vehicle.estimator = self.vision
         self.contact: WallContact | None = None  # set by attach_contact(): the tip touching the wall
         self._landing_target: tuple[float, Vec3] | None = None  # (sim time, body FRD) of the last one
         self.step_us = self.vehicle.step_us
@@ -374,6 +379,9 @@ class Autopilot:
 
     @property
     def ekf_ready(self) -> bool:
+        """The estimator has a position (GPS-denied: only while vision odometry is fresh)."""
+        if self.vision is not None and not self.vision.valid(self.t_s):
+            return False
         return self.t_s >= self.scenario.odometry.ekf_init_s
 
     @property
@@ -410,7 +418,18 @@ class Autopilot:
             "landed": self.landed,
             "servo_angle_rad": self.servo.angle_rad,
             "wind_ned_mps": list(v.wind_ned_mps),
-        } | self._contact_truth()
+        } | self._contact_truth() | self._vision_truth()
+
+    def _vision_truth(self) -> dict[str, Any]:
+        """GPS-denied: what the autopilot believes next to the truth, and whether vision drives it."""
+        if self.vision is None:
+            return {}
+        est = self.vehicle.estimate()
+        return {
+            "est_p_ned_m": [round(x, 5) for x in est.p_ned_m],
+            "pos_valid": self.ekf_ready,
+            "vision_fused": self.vision.fused,
+        }
 
     def attach_contact(self, contact: WallContact) -> None:
         """Let the end effector touch the wall: its force acts on the vehicle and is streamed."""
@@ -450,7 +469,7 @@ class Autopilot:
             "rx": dict(self.rx_counts),
             "handler_errors": self.handler_errors,
             "peers": [f"{LINK_NAMES[k[0]]}:{k[1]}/{k[2]}" for k in self.peers],
-        }
+        } | ({"vision": self.vision.status(self.t_s)} if self.vision is not None else {})
 
     # --- the physics step -------------------------------------------------------------------------
 
@@ -727,8 +746,17 @@ class Autopilot:
         return []
 
     def _on_companion_estimate(self, msg: MAVLinkMessage, link: int) -> list[Out]:
-        # Accepted and counted; the sim's estimator does not fuse companion data.
-        log.debug("sim companion message", type=msg.get_type(), link=LINK_NAMES[link])
+        # Counted always; fused only by a GPS-denied estimator (odometry.source: vision).
+        if self.vision is None:
+            log.debug("sim companion message", type=msg.get_type(), link=LINK_NAMES[link])
+            return []
+        hdr = msg.get_header()
+        if hdr.srcSystem != self.system_id:
+            return []  # another vehicle's companion
+        was_valid = self.vision.valid(self.t_s)
+        if self.vision.on_message(msg, self.t_s) and not was_valid:
+            log.info("vision position fused", fused=self.vision.fused, resets=self.vision.resets)
+            return [self._text(mavlink.MAV_SEVERITY_INFO, "EKF: vision position fusion started")]
         return []
 
     def _on_timesync(self, msg: MAVLinkMessage, link: int) -> list[Out]:

@@ -26,6 +26,7 @@ from flightd.sim.scenario import Scenario, load_scenario
 from flightd.sim.scene import Scene
 from flightd.sim.sensors import SensorStreamer
 from flightd.sim.server import LinkSpec, SimServer
+from flightd.sim.vo_camera import VoCameraStreamer
 
 log = get_logger("flightd.sim")
 
@@ -95,6 +96,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PORT",
         help="render RGB + ToF and stream them on this TCP port (0: any free port; overrides the scenario)",
     )
+    p.add_argument(
+        "--vo-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="render the vision-odometry RGBD camera and stream it on this TCP port (0: any free port; "
+        "overrides the scenario's vo_camera)",
+    )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
 
@@ -141,6 +150,12 @@ async def _run(args: argparse.Namespace, scenario: Scenario, truth: TextIO | Non
             cfg = dataclasses.replace(cfg, enabled=True, port=args.sensor_port)
         scene = Scene(scenario.scene, seed=seed)
         sensors = SensorStreamer(scene, RigExtrinsics(scenario.rig), cfg, host=args.host)
+    vo_camera = None
+    if scenario.vo_camera.enabled or args.vo_port is not None:
+        vcfg = scenario.vo_camera
+        if args.vo_port is not None:
+            vcfg = dataclasses.replace(vcfg, enabled=True, port=args.vo_port)
+        vo_camera = VoCameraStreamer(vcfg, seed, host=args.host)
     if scenario.contact.enabled:
         ap.attach_contact(
             WallContact(
@@ -152,7 +167,13 @@ async def _run(args: argparse.Namespace, scenario: Scenario, truth: TextIO | Non
             )
         )
     server = SimServer(
-        ap, links, speed=args.speed, truth_log=truth, duration_s=args.duration, sensors=sensors
+        ap,
+        links,
+        speed=args.speed,
+        truth_log=truth,
+        duration_s=args.duration,
+        sensors=sensors,
+        vo_camera=vo_camera,
     )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -178,6 +199,8 @@ async def _run(args: argparse.Namespace, scenario: Scenario, truth: TextIO | Non
         gcs_bind=f"{args.host}:{bound['gcs']}",
         gcs_to=f"{args.host}:{args.gcs_port}",
         sensor_port=sensors.port if sensors is not None else None,
+        vo_port=vo_camera.port if vo_camera is not None else None,
+        odometry_source=scenario.odometry.source,
     )
     try:
         report = await server.run(stop)
@@ -189,6 +212,7 @@ async def _run(args: argparse.Namespace, scenario: Scenario, truth: TextIO | Non
         status=ap.status(),
         tx=dict(server.tx_counts),
         sensors=sensors.status() if sensors is not None else None,
+        vo_camera=vo_camera.status() if vo_camera is not None else None,
     )
     return 0
 

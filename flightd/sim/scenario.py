@@ -21,6 +21,7 @@ from flightd.schema import ConfigError, load, load_file, param, section
 from flightd.sim.contact import ContactConfig
 from flightd.sim.scene import SceneConfig
 from flightd.sim.sensors import SensorStreamConfig
+from flightd.sim.vo_camera import VoCameraConfig
 
 Vec3 = tuple[float, float, float]
 
@@ -95,6 +96,18 @@ class OdometryConfig:
     gyro_std_dps: float = param(0.1, "deg/s", 0.0, 20.0, "HIGHRES_IMU gyro noise")
     reset_interval_s: float = param(
         0.0, "s", 0.0, 3600.0, "0: never; else the drift is zeroed this often and reset_counter counts it"
+    )
+    source: str = param(
+        "default",
+        doc="position source: default = truth + noise + drift (GPS / motion capture); vision = IMU "
+        "dead reckoning corrected by the companion's ODOMETRY / VISION_POSITION_ESTIMATE (GPS-denied)",
+        choices=("default", "vision"),
+    )
+    vision_timeout_s: float = param(
+        0.5, "s", 0.05, 10.0, "source vision: no position is reported when vision is older than this"
+    )
+    vision_gain: float = param(
+        0.5, "", 0.01, 1.0, "source vision: fraction of each vision innovation applied (1: take it as is)"
     )
 
 
@@ -189,6 +202,7 @@ class Scenario:
     contact: ContactConfig = section(ContactConfig, "end-effector tip touching the wall, blocks and holes")
     scene: SceneConfig = section(SceneConfig, "wall, targets, distractors, lighting, camera and ToF models")
     rig: RigGeometry = section(RigGeometry, "camera arm and ToF mount (must match the daemon's profile)")
+    vo_camera: VoCameraConfig = section(VoCameraConfig, "forward RGBD camera in a textured room (vision odometry)")
 
 
 def load_scenario(path: str | Path | None) -> Scenario:

@@ -34,6 +34,7 @@ from flightd.link.url import LinkUrl, Scheme
 from flightd.log import get_logger
 from flightd.sim.autopilot import LINK_NAMES, Autopilot, Out
 from flightd.sim.sensors import SensorStreamer
+from flightd.sim.vo_camera import VoCameraStreamer
 
 log = get_logger("flightd.sim.server")
 
@@ -100,6 +101,7 @@ class SimServer:
         truth_log: TextIO | None = None,
         duration_s: float | None = None,
         sensors: SensorStreamer | None = None,
+        vo_camera: VoCameraStreamer | None = None,
     ) -> None:
         if len(links) != len(LINK_NAMES):
             raise ValueError(f"expected {len(LINK_NAMES)} links ({', '.join(LINK_NAMES)}), got {len(links)}")
@@ -111,6 +113,7 @@ class SimServer:
         self.truth_log = truth_log
         self.duration_s = duration_s
         self.sensors = sensors
+        self.vo_camera = vo_camera
         self.codecs = [MavCodec(autopilot.system_id, autopilot.component_id) for _ in links]
         self.transports: list[UdpTransport] = []
         self.tx_counts: collections.Counter[str] = collections.Counter()
@@ -120,6 +123,8 @@ class SimServer:
     async def start(self) -> None:
         if self.sensors is not None:
             await self.sensors.start()
+        if self.vo_camera is not None:
+            await self.vo_camera.start()
         for i, spec in enumerate(self.links):
             url = LinkUrl(Scheme.UDPIN, host=spec.host, port=spec.bind_port)
             tr = UdpTransport(url, functools.partial(self._on_bytes, i))
@@ -133,6 +138,8 @@ class SimServer:
     async def close(self) -> None:
         if self.sensors is not None:
             await self.sensors.close()
+        if self.vo_camera is not None:
+            await self.vo_camera.close()
         for tr in self.transports:
             await tr.close()
         if self.truth_log is not None:
@@ -165,6 +172,8 @@ class SimServer:
         self._send(self.ap.step())
         if self.sensors is not None:
             self.sensors.tick(self.ap.t_s, self.ap.vehicle, self.ap.servo.angle_rad)
+        if self.vo_camera is not None:
+            self.vo_camera.tick(self.ap.t_s, self.ap.vehicle)
         if self.truth_log is not None and self.ap.t_us >= self._truth_next_us:
             self._write_truth()
 

@@ -126,6 +126,13 @@ class TrueState:
     on_ground: bool
 
 
+class EstimatorHook(Protocol):
+    """Replaces the estimate after each step (e.g. vision fusion when GPS-denied): gets the step's
+    sim time, the default estimate (AHRS attitude and rates), the IMU sample and the step length."""
+
+    def step(self, t_s: float, ahrs: Estimate, imu: ImuSample, dt_s: float) -> Estimate: ...
+
+
 class Vehicle:
     """The simulated airframe. `step()` advances one physics step of `dt_s`."""
 
@@ -173,6 +180,7 @@ class Vehicle:
         self._next_reset_s = odometry.reset_interval_s if odometry.reset_interval_s > 0.0 else math.inf
         self._estimate = self._make_estimate()
         self._imu = self._make_imu()
+        self.estimator: EstimatorHook | None = None  # set by the autopilot for a GPS-denied scenario
 
     # --- state access ----------------------------------------------------------------------------
 
@@ -335,6 +343,8 @@ class Vehicle:
         self._step_drift()
         self._estimate = self._make_estimate()
         self._imu = self._make_imu()
+        if self.estimator is not None:
+            self._estimate = self.estimator.step(self.t_s, self._estimate, self._imu, dt)
 
     def _step_attitude(self, q_sp: Quat, w_ff: Vec3, dt: float, armed: bool) -> None:
         cfg = self.cfg
