@@ -38,9 +38,16 @@ from flightd.perception.detector import make_detector
 from flightd.perception.extrinsics import RigExtrinsics
 from flightd.perception.task import PerceptionTask
 from flightd.record.task import RecorderTask
-from flightd.sensors.sources import OpenCVCamera, ReplaySource, SimSensorClient
+from flightd.sensors.sources import (
+    OpenCVCamera,
+    ReplaySource,
+    SevenScenesReplay,
+    SimRgbdClient,
+    SimSensorClient,
+)
 from flightd.tracking.core import TargetTracker
 from flightd.tracking.task import TrackingTask
+from flightd.vo.task import make_vision_odometry
 
 log = get_logger("flightd.app")
 
@@ -128,6 +135,7 @@ class App:
     recorder: RecorderTask | None = None
     tracking: TrackingTask | None = None
     operator: OperatorServer | None = None
+    vision_odometry: Any = None  # flightd.vo.task.VisionOdometryTask when the profile enables it
 
     async def _wait_autopilot(self) -> bool:
         try:
@@ -170,6 +178,8 @@ class App:
             log.info("perception", **self.perception.status())
         if self.tracking is not None:
             log.info("tracking", **self.tracking.status())
+        if self.vision_odometry is not None:
+            log.info("vision odometry", **self.vision_odometry.status())
 
     async def run(self, shutdown_trigger: Callable[[], Coroutine[Any, Any, object]]) -> None:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
@@ -192,6 +202,8 @@ class App:
                     extras.append(tg.create_task(self.tracking.run(), name="tracking"))
                 if self.operator is not None:
                     extras.append(tg.create_task(self.operator.run(), name="operator link"))
+                if self.vision_odometry is not None:
+                    extras.append(tg.create_task(self.vision_odometry.run(), name="vision odometry"))
                 stopper = tg.create_task(shutdown_trigger(), name="shutdown trigger")
                 # SIGTERM must work while we still wait for the autopilot, too.
                 heard = tg.create_task(self._wait_autopilot(), name="wait for autopilot")
@@ -273,6 +285,12 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
         if profile.operator.enabled
         else None
     )
+    vision_odometry = None
+    if profile.vision_odometry.enabled:
+        vision_odometry = make_vision_odometry(profile.vision_odometry, bus, link)
+        sensors.append(make_rgbd_source(profile, bus, clock))
+        if operator is not None:
+            operator.providers["vision_odometry"] = vision_odometry.status
     return App(
         profile,
         bus,
@@ -285,7 +303,17 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
         recorder,
         tracking,
         operator,
+        vision_odometry,
     )
+
+
+def make_rgbd_source(profile: Profile, bus: Bus, clock: LinkClock) -> Any:
+    """The RGBD source of vision odometry: the simulator's stream or a 7-Scenes sequence."""
+    v = profile.vision_odometry
+    if v.source == "replay":
+        intr = (v.width, v.height, v.fx, v.fy, v.cx, v.cy)
+        return SevenScenesReplay(bus, v.replay_dir, clock.now_s, v.replay_rate_hz, intr)
+    return SimRgbdClient(bus, v.sim_host, v.sim_port, clock.now_s)
 
 
 def make_operator(

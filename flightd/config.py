@@ -21,6 +21,7 @@ from flightd.perception.detector import DetectorConfig
 from flightd.perception.extrinsics import RigGeometry
 from flightd.schema import ConfigError, load, param, read_yaml, section
 from flightd.tracking.core import TrackerConfig
+from flightd.vo.config import VisionOdometryConfig
 
 
 @dataclass(frozen=True)
@@ -226,6 +227,9 @@ class Profile:
     record: RecordSection = section(RecordSection, "flight recorder")
     operator: OperatorSection = section(OperatorSection, "operator link: parameters, commands, status")
     log: LogSection = section(LogSection)
+    vision_odometry: VisionOdometryConfig = section(
+        VisionOdometryConfig, "vision-inertial odometry sent to the autopilot (GPS-denied flight)"
+    )
 
 
 def load_profile(path: str | Path, overrides: dict[str, Any] | None = None) -> Profile:

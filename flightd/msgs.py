@@ -261,3 +261,49 @@ class WallPlane:
     d_m: float
     inlier_ratio: float
     valid: bool
+
+
+# --- vision odometry ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Imu:
+    """One body IMU sample (HIGHRES_IMU): specific force (reads (0, 0, -9.81) level at rest) and
+    body rates, FRD. `t_s` is the sample time on the autopilot clock; it holds since the previous one."""
+
+    t_s: float
+    accel_frd_mps2: Vec3
+    gyro_frd_radps: Vec3
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RgbdCapture:
+    """One registered RGB + depth frame for vision odometry. Published by sensors/ (`rgbd`).
+
+    `color` HxWx3 uint8 RGB; `depth_mm` HxW uint16 z-depth in millimetres (0 and 65535 invalid);
+    `intrinsics` (width, height, fx, fy, cx, cy) in pixels, pinhole, camera optical frame.
+    """
+
+    t_s: float
+    frame_id: int
+    color: Any
+    depth_mm: Any
+    intrinsics: tuple[int, int, float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class VisionOdometry:
+    """The fused vision-inertial state at a frame's capture time. Published by vo/ (`vision_odometry`).
+
+    World: the vision frame, aligned with the autopilot's local NED when the task started (see
+    flightd.vo.task). `vo_ok`: the frame pair gave a motion estimate that the filter accepted.
+    """
+
+    t_s: float
+    p_ned_m: Vec3
+    v_ned_mps: Vec3
+    q_wxyz: Quat
+    w_frd_radps: Vec3
+    var_p_m2: Vec3
+    vo_ok: bool
+    reset_counter: int

@@ -33,9 +33,9 @@ import numpy as np
 
 from flightd.bus import Bus
 from flightd.log import get_logger
-from flightd.msgs import CameraFrame, ToFFrame
+from flightd.msgs import CameraFrame, RgbdCapture, ToFFrame
 from flightd.sensors.health import SourceHealth
-from flightd.sensors.wire import FrameDecoder, FrameKind
+from flightd.sensors.wire import FrameDecoder, FrameKind, unpack_rgbd
 
 log = get_logger("flightd.sensors")
 
@@ -279,3 +279,125 @@ class VendorToFAdapter(FrameSourceBase):
 
     def on_sdk_frame(self, frame_id: int, t_local_s: float, points_m: np.ndarray) -> None:
         self.loop.call_soon_threadsafe(self.deliver_tof, frame_id, self.local_to_daemon(t_local_s), points_m)
+
+
+# --- RGBD for vision odometry ----------------------------------------------------------------------
+
+
+def valid_rgbd(color: Any, depth_mm: Any) -> bool:
+    return (
+        isinstance(color, np.ndarray)
+        and isinstance(depth_mm, np.ndarray)
+        and color.dtype == np.uint8
+        and color.ndim == 3
+        and color.shape[2] == 3
+        and color.size > 0
+        and depth_mm.dtype == np.uint16
+        and depth_mm.shape == color.shape[:2]
+    )
+
+
+class RgbdSourceBase:
+    """Validation, health accounting and publication of RGBD frames on `rgbd` (RgbdCapture)."""
+
+    def __init__(self, bus: Bus, name: str, now_s: Callable[[], float], rate_hz: float) -> None:
+        self.now_s = now_s
+        self.t_rgbd = bus.topic("rgbd", RgbdCapture)
+        self.rgbd = SourceHealth(f"{name}.rgbd", rate_hz)
+
+    def deliver_rgbd(
+        self, frame_id: int, t_s: float, color: Any, depth_mm: Any, intrinsics: tuple[int, int, float, float, float, float]
+    ) -> bool:
+        if not valid_rgbd(color, depth_mm) or not math.isfinite(t_s) or not all(math.isfinite(float(k)) for k in intrinsics):
+            self.rgbd.rejected += 1
+            return False
+        self.rgbd.on_frame(frame_id, t_s, self.now_s())
+        self.t_rgbd.publish(RgbdCapture(t_s, frame_id, color, depth_mm, intrinsics))
+        return True
+
+    def status(self) -> dict[str, Any]:
+        self.rgbd.update(self.now_s())
+        return {"rgbd": self.rgbd.as_dict()}
+
+
+class SimRgbdClient(RgbdSourceBase):
+    """The simulator's vision-odometry RGBD stream (`flightd sim --vo-port`, FrameKind.RGBD frames whose
+    `extra.intrinsics` is [width, height, fx, fy, cx, cy]). Reconnects when the simulator restarts."""
+
+    def __init__(self, bus: Bus, host: str, port: int, now_s: Callable[[], float], rate_hz: float = 30.0) -> None:
+        super().__init__(bus, "sim", now_s, rate_hz)
+        self.host, self.port = host, port
+        self.decoder = FrameDecoder()
+        self.connects = 0
+
+    def on_frame(self, f: Any) -> bool:
+        if f.kind is not FrameKind.RGBD:
+            return False
+        parts = unpack_rgbd(f.array)
+        k = f.extra.get("intrinsics")
+        if parts is None or not (isinstance(k, list) and len(k) == 6):
+            self.rgbd.rejected += 1
+            return False
+        return self.deliver_rgbd(f.frame_id, f.t_s, parts[0], parts[1], (int(k[0]), int(k[1]), *map(float, k[2:])))  # type: ignore[arg-type]
+
+    async def run(self) -> None:
+        while True:
+            try:
+                async with asyncio.timeout(SIM_CONNECT_TIMEOUT_S):
+                    reader, writer = await asyncio.open_connection(self.host, self.port)
+            except (OSError, TimeoutError):
+                await asyncio.sleep(RECONNECT_S)
+                continue
+            self.connects += 1
+            log.info("sim rgbd connected", host=self.host, port=self.port)
+            self.decoder = FrameDecoder()
+            try:
+                while True:
+                    data = await reader.read(1 << 20)
+                    if not data:
+                        break
+                    for f in self.decoder.feed(data):
+                        self.on_frame(f)
+            except OSError as e:
+                log.warning("sim rgbd read failed", error=str(e))
+            finally:
+                writer.close()
+                with contextlib.suppress(OSError):
+                    await writer.wait_closed()
+            log.warning("sim rgbd disconnected; retrying")
+            await asyncio.sleep(RECONNECT_S)
+
+
+class SevenScenesReplay(RgbdSourceBase):
+    """Plays a 7-Scenes sequence directory (flightd.vo.dataset) at `rate_hz`, stamped on the daemon
+    clock from the first frame on. Unreadable frames are counted as rejected and skipped."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        directory: str | Path,
+        now_s: Callable[[], float],
+        rate_hz: float,
+        intrinsics: tuple[int, int, float, float, float, float],
+    ) -> None:
+        from flightd.vo.dataset import Intrinsics, read_sequence
+
+        super().__init__(bus, "replay", now_s, rate_hz)
+        self.rate_hz = rate_hz
+        self.intrinsics = intrinsics
+        self.seq = read_sequence(directory, Intrinsics(*intrinsics))
+
+    async def run(self) -> None:
+        from flightd.vo.dataset import DatasetError
+
+        t0 = self.now_s()
+        for i in range(len(self.seq)):
+            try:
+                color, depth = self.seq.color(i), self.seq.depth_mm(i)
+            except (DatasetError, OSError, ValueError) as e:
+                log.warning("replay rgbd frame unreadable", index=i, error=str(e))
+                self.rgbd.rejected += 1
+                continue
+            self.deliver_rgbd(i, t0 + i / self.rate_hz, color, depth, self.intrinsics)
+            await asyncio.sleep(1.0 / self.rate_hz)
+        self.rgbd.ended = True
