@@ -9,7 +9,7 @@ A render still busy when the next is due drops that frame (counted); a slow clie
 Frames: sim world local NED; the room is the box [0, Lx] x [0, Ly] x [-H, 0] of its own NED frame,
 whose origin sits at `room_origin_ned_m` in the sim's NED (same axes), so
     T_room_cam = T_room_ned @ T_ned_body @ T_body_cam,   T_body_cam = synth.T_body_cam_forward()
-(camera optical frame: z along body x). The camera is at the body origin.
+(camera optical frame: z along body x), at `camera_offset_frd_m` on the body.
 """
 
 from __future__ import annotations
@@ -52,6 +52,9 @@ class VoCameraConfig:
     room_origin_ned_m: tuple[float, float, float] = param(
         (-2.0, -3.0, 0.0), "m", -1000.0, 1000.0, "the room's corner (north-, east-most low) in sim NED"
     )
+    camera_offset_frd_m: tuple[float, float, float] = param(
+        (0.1, 0.0, -0.12), "m", -2.0, 2.0, "camera position on the body, FRD (must match the daemon's profile)"
+    )
     n_crates: int = param(0, "", 0, 10, "obstacle crates on the floor (keep the flight path clear)")
     depth_sigma_mm_at_1m: float = param(1.5, "mm", 0.0, 50.0, "depth noise sigma at 1 m (grows with z^2)")
     depth_invalid_fraction: float = param(0.02, "", 0.0, 0.9, "random depth dropouts")
@@ -83,6 +86,7 @@ class VoCameraStreamer:
         self.scene = RoomScene(cfg.room_seed, size_m=cfg.room_size_m, n_crates=cfg.n_crates, n_pillars=0)
         self.noise = DepthNoise(seed, cfg.depth_sigma_mm_at_1m, cfg.depth_invalid_fraction)
         self.T_body_cam = T_body_cam_forward()
+        self.T_body_cam[:3, 3] = cfg.camera_offset_frd_m
         self.T_room_ned = make_T(np.eye(3), -np.asarray(cfg.room_origin_ned_m, dtype=np.float64))
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vo-render")
         self._pending: Future[tuple[_Snap, np.ndarray]] | None = None

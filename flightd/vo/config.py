@@ -31,6 +31,9 @@ class VisionOdometryConfig:
     sim_port: int = param(14610, "", 1, 65535, "sim: RGBD stream TCP port (flightd sim --vo-port)")
     replay_dir: str = param("", doc="replay: a 7-Scenes sequence directory (frame-NNNNNN.color.png ...)")
     replay_rate_hz: float = param(30.0, "Hz", 0.5, 240.0, "replay: frame rate played")
+    camera_offset_frd_m: tuple[float, float, float] = param(
+        (0.1, 0.0, -0.12), "m", -2.0, 2.0, "forward camera's position on the body, FRD (optical z = body x)"
+    )
     imu_rate_hz: float = param(200.0, "Hz", 10.0, 1000.0, "HIGHRES_IMU rate requested from the autopilot")
     max_failures: int = param(
         15, "", 1, 1000, "consecutive frames without a usable motion estimate before the filter restarts"

@@ -242,7 +242,7 @@ class VisionOdometryTask:
 
 def make_vision_odometry(cfg: VisionOdometryConfig, bus: Bus, link: Any) -> VisionOdometryTask:
     """The task with its estimator (classical or learned) and fusion from the profile section."""
-    from flightd.vo.ukf import ImuNoise
+    from flightd.vo.ukf import T_BODY_CAM_FORWARD, ImuNoise
 
     est: Any
     if cfg.estimator == "learned":
@@ -254,7 +254,9 @@ def make_vision_odometry(cfg: VisionOdometryConfig, bus: Bus, link: Any) -> Visi
 
         est = ClassicalOdometry()
     noise = ImuNoise(cfg.gyro_noise_radps_sqrthz, cfg.accel_noise_mps2_sqrthz, cfg.gyro_bias_rw, cfg.accel_bias_rw)
-    core = VioCore(est, fusion=cfg.fusion, imu_noise=noise, max_failures=cfg.max_failures)
+    T_body_cam = T_BODY_CAM_FORWARD.copy()
+    T_body_cam[:3, 3] = cfg.camera_offset_frd_m
+    core = VioCore(est, fusion=cfg.fusion, imu_noise=noise, T_body_cam=T_body_cam, max_failures=cfg.max_failures)
     task = VisionOdometryTask(cfg, bus, link, core)
     if hasattr(link, "add_listener"):
         link.add_listener(task.on_mavlink)
