@@ -104,7 +104,7 @@ class OdometryConfig:
         choices=("default", "vision"),
     )
     vision_timeout_s: float = param(
-        0.5, "s", 0.05, 10.0, "source vision: no position is reported when vision is older than this"
+        1.0, "s", 0.05, 10.0, "source vision: no position is reported when vision is older than this"
     )
     vision_gain: float = param(
         0.5, "", 0.01, 1.0, "source vision: fraction of each vision innovation applied (1: take it as is)"

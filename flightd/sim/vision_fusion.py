@@ -83,7 +83,7 @@ def decode_vision(msg: Any) -> VisionSample | None:
 class VisionFusion:
     """See the module docstring. `step()` is the Vehicle's estimator hook; `on_vision()` fuses."""
 
-    def __init__(self, timeout_s: float = 0.5, gain: float = 0.5) -> None:
+    def __init__(self, timeout_s: float = 1.0, gain: float = 0.5) -> None:
         if not 0.0 < gain <= 1.0:
             raise ValueError(f"gain must be in (0, 1], is {gain}")
         self.timeout_s = timeout_s

@@ -6,7 +6,7 @@ name: gps_denied
 seed: 5
 odometry:
   source: vision                 # no position without vision odometry (none is streamed before)
-  vision_timeout_s: 0.5          # vision older than this: position invalid, like EKF2 without aiding
+  vision_timeout_s: 1.0          # vision older than this: no position (PX4 dead-reckons a while, then gives up)
   vision_gain: 0.5               # fraction of each vision innovation applied at its capture time
 vo_camera:
   enabled: true
@@ -20,7 +20,7 @@ vo_camera:
   cy: 119.5
   room_seed: 7
   room_size_m: [6.0, 8.0, 3.0]   # north, east, height
-  room_origin_ned_m: [-2.0, -3.0, 0.0]   # take-off point 2 m from the south wall, 4 m from the north wall
+  room_origin_ned_m: [-3.0, -3.0, 0.0]   # take-off point 3 m from the north wall the camera faces (1-3 m on the square)
   camera_offset_frd_m: [0.1, 0.0, -0.12]
 contact:
   enabled: false                 # no peg wall here: the room's own walls are 2 m beyond the path

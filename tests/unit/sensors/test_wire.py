@@ -67,3 +67,31 @@ def test_unframeable_dtype_is_refused_with_the_allowed_list():
 
     with pytest.raises(ValueError, match="cannot be framed; allowed"):
         encode_frame(FrameKind.RGB, 0, 0.0, np.zeros(3, dtype=np.complex64))
+
+
+def test_rgbd_frame_round_trip_keeps_colour_and_depth_exactly():
+    from flightd.sensors.wire import pack_rgbd, unpack_rgbd
+
+    rng = np.random.default_rng(3)
+    color = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    depth = rng.integers(0, 65536, (24, 32), dtype=np.uint16)
+    depth[0, 0], depth[0, 1] = 65535, 0  # the invalid codes survive too
+    data = blob(FrameKind.RGBD, 7, 1.25, pack_rgbd(color, depth), {"intrinsics": [32, 24, 30.0, 30.0, 15.5, 11.5]})
+    frames = FrameDecoder().feed(data)
+    assert len(frames) == 1 and frames[0].kind is FrameKind.RGBD and frames[0].t_s == 1.25
+    out = unpack_rgbd(frames[0].array)
+    assert out is not None
+    assert np.array_equal(out[0], color) and np.array_equal(out[1], depth) and out[1].dtype == np.uint16
+    assert frames[0].extra["intrinsics"][2] == 30.0
+
+
+def test_unpack_rgbd_refuses_other_layouts():
+    from flightd.sensors.wire import pack_rgbd, unpack_rgbd
+
+    assert unpack_rgbd(np.zeros((4, 4, 3), np.uint8)) is None
+    assert unpack_rgbd(np.zeros((4, 4, 5), np.uint16)) is None
+    assert unpack_rgbd(np.zeros((0, 4, 5), np.uint8)) is None
+    import pytest
+
+    with pytest.raises(ValueError, match="depth must be uint16"):
+        pack_rgbd(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32))
