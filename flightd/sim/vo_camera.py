@@ -50,7 +50,7 @@ class VoCameraConfig:
         (6.0, 8.0, 3.0), "m", 1.0, 100.0, "room extent north, east, height"
     )
     room_origin_ned_m: tuple[float, float, float] = param(
-        (-2.0, -3.0, 0.0), "m", -1000.0, 1000.0, "the room's corner (north-, east-most low) in sim NED"
+        (-2.0, -3.0, 0.0), "m", -1000.0, 1000.0, "the room's south-west floor corner (min north, min east) in sim NED"
     )
     camera_offset_frd_m: tuple[float, float, float] = param(
         (0.1, 0.0, -0.12), "m", -2.0, 2.0, "camera position on the body, FRD (must match the daemon's profile)"

@@ -49,6 +49,10 @@ odometry:                        # reported estimate = truth + white noise + pos
   accel_std_mps2: 0.05           # HIGHRES_IMU noise
   gyro_std_dps: 0.1
   reset_interval_s: 0.0          # > 0: zero the drift this often, ODOMETRY.reset_counter counts it
+  source: default                # vision: GPS-denied, position from the companion's ODOMETRY /
+                                 #   VISION_POSITION_ESTIMATE fused with the IMU (see gps_denied.yaml)
+  vision_timeout_s: 1.0          # vision: no position when vision is older than this
+  vision_gain: 0.5               # vision: fraction of each innovation applied (1 = take vision as is)
 
 servo:                           # camera / end-effector arm tilt
   # PWM <-> angle is linear: pwm_min_us <-> angle_at_pwm_min_deg, pwm_max_us <-> angle_at_pwm_max_deg.
@@ -96,3 +100,21 @@ contact:                         # the end-effector tip touching the wall, targe
   damping_n_s_per_m: 60.0
   friction: 0.3                  # Coulomb, tip on the wall / block face
   hole_wall_stiffness_n_per_m: 3000.0  # a seated tip is held laterally by the hole wall
+
+vo_camera:                       # forward RGBD camera for vision odometry, in a textured room
+  enabled: false                 # `flightd sim --vo-port N` turns it on (0: any free port)
+  port: 14610
+  rate_hz: 30.0
+  width: 320
+  height: 240
+  fx: 292.5
+  fy: 292.5
+  cx: 159.5
+  cy: 119.5
+  room_seed: 7                   # texture and layout of the room (flightd.vo.synth.RoomScene)
+  room_size_m: [6.0, 8.0, 3.0]   # north, east, height
+  room_origin_ned_m: [-2.0, -3.0, 0.0]   # the room's south-west floor corner in sim NED (floor = ground)
+  camera_offset_frd_m: [0.1, 0.0, -0.12] # camera on the body, FRD (the daemon's profile must match)
+  n_crates: 0
+  depth_sigma_mm_at_1m: 1.5      # Kinect-like depth noise, sigma grows with z^2
+  depth_invalid_fraction: 0.02
