@@ -130,3 +130,37 @@ def test_core_waits_for_the_attitude_then_restarts_after_failures(scene):
         assert out is not None and all(math.isfinite(x) for x in (*out.p_m, *out.v_mps, *out.q_wxyz))
     # 7 blank pairs after the start: two restarts after 3 failures each, each counted on the wire
     assert core.vo_failures == 7 and core.restarts == 2 and out.reset_counter == 2 and not out.vo_ok
+
+
+async def test_seven_scenes_replay_publishes_rgbd_and_chained_vo_follows_it(tmp_path, scene):
+    # Given a short 7-Scenes sequence (0.1 m north over 4 frames) and vision odometry without IMU
+    from flightd.bus import Bus
+    from flightd.sensors.sources import SevenScenesReplay
+    from flightd.vo.dataset import Intrinsics, RgbdFrame, write_sequence
+
+    intr = Intrinsics(*INTR)
+    T_wb = flight(4, 30.0)
+    frames = []
+    for k, T in enumerate(T_wb):
+        T_wc = T @ T_body_cam_forward()
+        color, depth = scene.render(T_wc, intr)
+        frames.append(RgbdFrame(k, color, depth, T_wc))
+    write_sequence(tmp_path / "seq-01", frames, intr)
+    bus = Bus()
+    src = SevenScenesReplay(bus, tmp_path / "seq-01", lambda: 0.0, 200.0, INTR)
+    core = VioCore(ClassicalOdometry(), fusion="none")
+    sub = bus.topic("rgbd", RgbdCapture).subscribe()
+    import asyncio
+
+    task = asyncio.create_task(src.run())
+    outs = []
+    for _ in range(4):
+        cap = await asyncio.wait_for(sub.next(), 5.0)
+        outs.append(core.process(cap))
+    await task
+    # Then every frame arrived and the chained motion is the sequence's (camera forward = body x)
+    assert src.rgbd.received == 4 and src.rgbd.rejected == 0
+    assert all(o is not None for o in outs)
+    moved = np.subtract(outs[-1].p_m, outs[0].p_m)
+    true = T_wb[-1, :3, 3] - T_wb[0, :3, 3]
+    assert np.linalg.norm(moved - true) < 0.005, (moved, true)
