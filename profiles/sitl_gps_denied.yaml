@@ -36,6 +36,6 @@ vision_odometry:
   sim_port: 14610                 # flightd sim --vo-port
   imu_rate_hz: 200
   camera_offset_frd_m: [0.1, 0.0, -0.12]   # as the scenario's vo_camera
-  # Near the simulator's IMU (profiles/scenarios/default.yaml odometry.*_std at 200 Hz), with a 3-4x margin
-  gyro_noise_radps_sqrthz: 5.0e-4
-  accel_noise_mps2_sqrthz: 1.2e-2
+  # The simulator's IMU (profiles/scenarios/default.yaml odometry.*_std at 200 Hz) with a 2x margin
+  gyro_noise_radps_sqrthz: 2.5e-4
+  accel_noise_mps2_sqrthz: 7.0e-3

@@ -46,9 +46,8 @@ async def test_takeoff_and_a_1m_leg_on_vision_odometry_only(tmp_path):
         await daemon.stop()
         await sim.stop()
     truth = read_truth(truth_path)
-    assert not daemon.find("control state") or not any(
-        e.get("mode") == "hold" and e.get("reason") == "odometry stale" for e in daemon.find("control state")
-    ), daemon.lines[-20:]
+    stale = [e for e in daemon.find("control state") if e.get("reason") == "odometry stale"]
+    assert not stale, daemon.lines[-20:]
     start = truth[0]["p_ned_m"]
     goal = [s + g for s, g in zip(start, GOAL_FROM_START_M, strict=True)]
     err = math.dist(at_goal["p_ned_m"], goal)
