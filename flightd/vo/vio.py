@@ -35,8 +35,8 @@ from numpy.typing import NDArray
 from flightd.msgs import Imu, Quat, RgbdCapture, Vec3
 from flightd.vo.dataset import Intrinsics, RgbdFrame
 from flightd.vo.estimator import RelativePoseEstimator
-from flightd.vo.poses import quat_to_matrix
-from flightd.vo.ukf import T_BODY_CAM_FORWARD, ImuNoise, VisualInertialUkf, _quat_from_matrix
+from flightd.vo.poses import matrix_to_quat, quat_to_matrix
+from flightd.vo.ukf import T_BODY_CAM_FORWARD, ImuNoise, VisualInertialUkf
 
 F64 = NDArray[np.float64]
 
@@ -99,6 +99,7 @@ class VioCore:
         self._consecutive_fail = 0
         self.reset_counter = 0
         self.started = False
+        self._last_output: VioOutput | None = None  # the restart point
         # counters
         self.frames = 0
         self.vo_ok = 0
@@ -277,8 +278,6 @@ class VioCore:
 
     # -- output -------------------------------------------------------------------------------------
 
-    _last_output: VioOutput | None = None
-
     def _output(self, t_s: float, *, vo_ok: bool) -> VioOutput | None:
         if self.fusion == "ukf":
             assert self.ukf is not None
@@ -295,7 +294,7 @@ class VioCore:
         else:
             R = self._T_world_body[:3, :3]
             p, v = self._T_world_body[:3, 3], self._v_none
-            q = _quat_from_matrix(R)
+            q = matrix_to_quat(R)
             pose_cov = np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4]) * (1 + self.frames)  # chained: grows
             vel_cov = np.eye(3) * 0.01
             bg = np.zeros(3)
