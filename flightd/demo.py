@@ -24,6 +24,7 @@ from typing import Any
 from flightd.harness import GcsObserver, SitlPorts, read_truth, start_daemon, start_sim
 
 DEMO_TIMEOUT_S = 420.0  # wall-clock cap on one run at speed 1
+ABORT_GIVE_UP_S = 10.0  # an aborted mission hovering this long (nobody re-engages): the run has failed
 CONTACT_HOLD_S = 10.0  # the tip seated in the hole this long is a success (thesis 4.3)
 DEFAULT_SCENARIO = "profiles/scenarios/peg_insertion.yaml"
 DEFAULT_PROFILE = "profiles/sitl_mission.yaml"
@@ -39,6 +40,7 @@ MISSION_EVENTS = (
 )
 NEAR_M = 1.0  # tracker error "within 1 m" of the camera
 FAR_BAND_M = (2.5, 3.5)  # and "at 3 m"
+ON_TARGET_M = 0.3  # an estimate this close to the true hole is following it (else: a distractor)
 
 
 async def one_run(seed: int, speed: float, scenario: str | None, profile: str, quiet: bool) -> dict[str, Any]:
@@ -63,6 +65,7 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
 
         say(f"sim up (offboard {ports.offboard}, gcs {ports.gcs}, sensors {sensor_port}); daemon starting")
         seen = 0
+        abort_wall_s: float | None = None
         deadline = time.monotonic() + DEMO_TIMEOUT_S / max(1.0, speed)
         while time.monotonic() < deadline:
             for e in daemon.events[seen:]:
@@ -75,6 +78,14 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
             states = daemon.find("control state")
             if any(d.get("mode") == "done" for d in states) and not gcs.armed and gcs.heartbeats > 0:
                 break
+            aborts = [d for d in daemon.find("mission state") if d.get("state") in ("abort", "acquire")]
+            if aborts and aborts[-1].get("state") == "abort":
+                abort_wall_s = abort_wall_s if abort_wall_s is not None else time.monotonic()
+                if time.monotonic() - abort_wall_s > ABORT_GIVE_UP_S / max(1.0, speed):
+                    reason = f"mission aborted: {aborts[-1].get('reason', '')}"
+                    break
+            else:
+                abort_wall_s = None
             holds = [d for d in states if d.get("mode") == "hold"]
             if holds:
                 reason = f"control hold: {holds[0].get('reason', '')}"
@@ -142,15 +153,24 @@ def evaluate(truth: list[dict[str, Any]], mission: list[dict[str, Any]]) -> dict
         lat = [r["tip_lateral_error_m"] for r in truth if r.get("touching") and r.get("tip_lateral_error_m")]
         if lat:
             out["ee_error_mm"] = round(1000 * statistics.median(lat), 2)
+    # Over the mission only: before ACQUIRE the tracker may follow any hole-like spot it saw first.
+    t_from = t_acquire if t_acquire is not None else math.inf
     pairs = [
         (r["target_est_body_m"], r["target_true_body_m"])
         for r in truth
-        if r.get("target_est_body_m") is not None and r.get("target_true_body_m") is not None
+        if r["t_s"] >= t_from
+        and r.get("target_est_body_m") is not None
+        and r.get("target_true_body_m") is not None
     ]
-    errs_m = [math.dist(e, t) for e, t in pairs]
+    # Estimation error while the tracker follows the hole; how often it follows something else (a
+    # distractor) is reported apart, as the selection rate, so one does not hide the other.
+    on_hole = [(e, t) for e, t in pairs if math.dist(e, t) <= ON_TARGET_M]
+    out["target_selected_fraction"] = round(len(on_hole) / len(pairs), 3) if pairs else None
+    errs_m = [math.dist(e, t) for e, t in on_hole]
     out["tracker_error_cm"] = round(100 * statistics.fmean(errs_m), 2) if errs_m else None
-    near = [math.dist(e, t) for e, t in pairs if math.hypot(*t) <= NEAR_M + 0.45]
-    far = [math.dist(e, t) for e, t in pairs if FAR_BAND_M[0] <= math.hypot(*t) <= FAR_BAND_M[1]]
+    # body-frame distance of the hole minus the 0.45 m from body origin to camera ~ camera range
+    near = [math.dist(e, t) for e, t in on_hole if math.hypot(*t) <= NEAR_M + 0.45]
+    far = [math.dist(e, t) for e, t in on_hole if FAR_BAND_M[0] <= math.hypot(*t) <= FAR_BAND_M[1]]
     out["tracker_error_near_cm"] = round(100 * statistics.fmean(near), 2) if near else None
     out["tracker_error_far_cm"] = round(100 * statistics.fmean(far), 2) if far else None
     out["tracker_samples"] = len(pairs)
