@@ -25,7 +25,9 @@ perception:
     # the axis, towards spots well below a hole that is level with the vehicle.)
     selection: nearest_aim
     aim_cam: [0.0, 0.0, 1.0]
-    aim_max_rad: 0.25                # ~14 deg: a spot farther off the aim is not what we are pointed at
+    aim_max_rad: 0.06                # ~3.4 deg: pointed at it, not merely near it; the mission locks the
+                                     # choice when it starts aligning (the hole then moves off the axis)
+    aim_hysteresis_rad: 0.01
 operator:
   enabled: true
 control:

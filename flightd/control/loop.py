@@ -205,7 +205,9 @@ class ControlTask:
         for note in mo.notes:
             log.warning("mission command refused", note=note)
         if mo.select_track_id is not None:
-            self.tracker_commands.put(mo.select_track_id)
+            self.tracker_commands.put(mo.select_track_id)  # the operator's choice
+        if out.lock_track_id is not None:
+            self.tracker_commands.put(out.lock_track_id)  # the mission's lock (-1: release)
         if _elapsed(t_s, self._last_mission_log_t) >= MISSION_LOG_PERIOD_S:
             self._last_mission_log_t = t_s
             mission = self.core.mission

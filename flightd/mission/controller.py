@@ -83,7 +83,8 @@ MISSION_POLICY_GROUP: dict[str, str] = {
 }
 APPROACH_RECOVERY_FACTOR = 3.0  # in APPROACH the tip may close in at this x the reference speed ...
 APPROACH_RECOVERY_MIN_MPS = 0.03  # ... and at least this fast
-SPEED_GOVERNOR_GAIN_PER_S = 2.0  # braking acceleration per m/s over the velocity limit
+SPEED_GOVERNOR_GAIN_PER_S = 2.0
+RELEASE_TRACK = -1  # lock_track_id: back to the tracker's own selection  # braking acceleration per m/s over the velocity limit
 
 
 @dataclass(frozen=True)
@@ -138,6 +139,7 @@ class ControllerOutput:
     align_error_m: float
     contact: bool
     a_body: FloatArray = field(default_factory=lambda: np.zeros(6))
+    lock_track_id: int | None = None  # ask the tracker to follow this track (RELEASE_TRACK: let go)
 
 
 def plane_to_body(plane: WallPlane, T_body_cam: FloatArray) -> PlaneBody | None:
@@ -290,9 +292,14 @@ class MissionController:
                 commands=tuple(commands),
             )
         )
+        lock: int | None = None
         if mo.state is not self._last_state:
             if mo.state not in TARGET_STATES:
                 reset_all([p for n, p in self.policies.items() if n != "hover"])
+            if mo.state is MissionState.ALIGN and target is not None and target.valid:
+                lock = target.track_id  # follow this one target from here on, whatever else appears
+            elif mo.state in (MissionState.ABORT, MissionState.DONE, MissionState.ACQUIRE):
+                lock = RELEASE_TRACK
             self._last_state = mo.state
 
         inp = PolicyInputs(
@@ -321,7 +328,7 @@ class MissionController:
             outputs.append(hover(_with_owned(inp, owned)))
         a_star, debug = resolve(outputs, weights, self.resolve_cfg)
         sp = self._setpoint(t_s, odom, R_wb, a_star, dt, mo)
-        out = ControllerOutput(sp, mo, debug, tuple(outputs), wall_d, align, contact, a_star)
+        out = ControllerOutput(sp, mo, debug, tuple(outputs), wall_d, align, contact, a_star, lock)
         self.last = out
         return out
 

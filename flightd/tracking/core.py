@@ -210,6 +210,9 @@ class TrackerConfig:
     aim_max_rad: float = param(
         3.2, "rad", 0.0, 3.2, "nearest_aim: tracks farther than this from the aim are not followed"
     )
+    reacquire_radius_m: float = param(
+        0.05, "m", 0.001, 1.0, "a chosen track that was dropped is taken up again by a new one this close"
+    )
     aim_hysteresis_rad: float = param(
         0.05, "rad", 0.0, 3.2, "nearest_aim: another track must be this much nearer the aim to take over"
     )
@@ -499,6 +502,8 @@ class TargetTracker:
         self._tracks: dict[int, _Track] = {}
         self._next_id = 1
         self._operator_id: int | None = None
+        self._lock_p_world: FloatArray | None = None  # where a dropped chosen track was (re-acquire)
+        self._tracks_dropped_p: dict[int, FloatArray] = {}
         self._auto_id: int | None = None  # nearest_aim's sticky choice
         self._ever_found = False
         self._cand_t: deque[float] = deque()
@@ -636,6 +641,7 @@ class TargetTracker:
         """Follow `track_id` while it lives (None: back to the first confirmed); False if unknown."""
         if track_id is None:
             self._operator_id = None
+            self._lock_p_world = None
             return True
         if track_id not in self._tracks:
             return False
@@ -852,11 +858,17 @@ class TargetTracker:
                 self._drop(tid, ResetReason.LEFT_FOV)
 
     def _drop(self, track_id: int, reason: ResetReason) -> None:
+        self._tracks_dropped_p[track_id] = self._tracks[track_id].p_world_m.copy()
         del self._tracks[track_id]
         self._resets[reason.value] += 1
         self._last_reset_reason = reason.value
         if self._operator_id == track_id:
-            self._operator_id = None  # the operator's choice lived with its track
+            # The choice lived with its track; where it was is kept, so a track re-initialised on
+            # the same spot is taken up again (a close-range dropout must not switch targets).
+            tr = self._tracks_dropped_p.pop(track_id, None)
+            self._operator_id = None
+            if tr is not None:
+                self._lock_p_world = tr
 
     def _drop_all(self, reason: ResetReason) -> None:
         for tid in list(self._tracks):
@@ -866,8 +878,22 @@ class TargetTracker:
         self._cand_since_t_s = None
 
     def _selected(self) -> _Track | None:
+        self._tracks_dropped_p.clear()
         if self._operator_id is not None and self._operator_id in self._tracks:
             return self._tracks[self._operator_id]
+        if self._lock_p_world is not None:
+            lock = self._lock_p_world
+            near = [
+                tr
+                for tr in self._tracks.values()
+                if tr.confirmed_t_s is not None
+                and float(np.linalg.norm(tr.p_world_m - lock)) <= self.cfg.reacquire_radius_m
+            ]
+            if near:
+                tr = min(near, key=lambda t: float(np.linalg.norm(t.p_world_m - lock)))
+                self._operator_id, self._lock_p_world = tr.track_id, None
+                return tr
+            return None  # keep waiting for the chosen target rather than take another
         confirmed = [tr for tr in self._tracks.values() if tr.confirmed_t_s is not None]
         if not confirmed:
             return None

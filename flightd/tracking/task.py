@@ -98,7 +98,7 @@ class TrackingTask:
 
     def on_odometry(self, odo: Odometry) -> TrackEstimate:
         while (track_id := self.selections.get_nowait()) is not None:
-            self.tracker.select(int(track_id))
+            self.tracker.select(int(track_id) if track_id >= 0 else None)
         self.tracker.on_odometry(odo)
         est = self.tracker.predict(odo.t_s)
         self.t_est.publish(est)

@@ -576,3 +576,20 @@ def test_nearest_aim_hysteresis_keeps_the_choice_against_a_marginally_nearer_one
     tr, _, ahead = _two_targets_tracked("nearest_aim", aim_hysteresis_rad=3.0)
     # with a hysteresis wider than any angle the first choice (the one aside) is kept
     assert err_m(tr.predict(3.0).p_world_ned_m, ahead) > 0.3
+
+
+def test_a_chosen_track_that_drops_out_is_taken_up_again_on_the_same_spot_not_switched():
+    ahead = target_ahead(1.5, HOVER)
+    aside = target_ahead(1.5, HOVER, offset_ey_m=0.2)
+    det = DetectorModel(tp_rate=1.0, outliers_per_frame=0.0, rng=np.random.default_rng(7))
+    tr = TargetTracker(TrackerConfig(init_window_s=0.5, confirm_timeout_s=0.5))
+    run(tr, HOVER, 2.0, lambda t, i: det.frame(t, i, HOVER, [ahead, aside]))
+    chosen = next(e for e in tr.tracks() if err_m(e.p_world_ned_m, ahead) < 0.03)
+    assert tr.select(chosen.track_id)
+    # the chosen target vanishes long enough for its track to be dropped; the other stays
+    run(tr, HOVER, 1.5, lambda t, i: det.frame(t, i, HOVER, [aside]), t0_s=2.005)
+    assert not tr.predict(3.5).valid  # waiting for the chosen one, not following the other
+    # it reappears: a new track on the same spot is followed again
+    run(tr, HOVER, 2.0, lambda t, i: det.frame(t, i, HOVER, [ahead, aside]), t0_s=3.505)
+    est = tr.predict(5.5)
+    assert est.valid and err_m(est.p_world_ned_m, ahead) < 0.03 and est.track_id != chosen.track_id
