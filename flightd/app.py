@@ -343,6 +343,9 @@ def make_operator(
     def retune(key: str, value: Any) -> None:
         if key.startswith("control."):
             control.core.cfg = core_config(params.config)
+        mission = control.core.mission
+        if mission is not None and key.startswith(("control.policies.", "mission_control.")):
+            mission.retune(params.config.control.policies, params.config.mission_control)
         elif key.startswith("perception.") and perception is not None:
             p = params.config.perception
             perception.retune(p.detector, p.depth)  # raises: ParamTable rolls the value back

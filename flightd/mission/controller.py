@@ -194,6 +194,13 @@ class MissionController:
         if pb is not None:
             self.plane, self._plane_t_s = pb, plane.t_s
 
+    def retune(self, policies: PoliciesConfig, config: MissionControlConfig) -> None:
+        """Operator PARAM_SET of a policy gain or weight: the policies are built anew between two
+        ticks (integrators and the hover anchor start afresh)."""
+        built = build_policies(policies)  # raises before anything changes
+        self.policies_cfg, self.policies, self.base_weights = policies, built, policy_weights(policies)
+        self.cfg = config
+
     def start(self, odom: Odometry) -> None:
         """A fresh attitude command from the measured state; the hover anchor where we are."""
         self.q_cmd = odom.q_wxyz

@@ -118,10 +118,19 @@ SECTION_ABBREV: dict[str, str] = {
     "perception.detector.onnx": "YOLO",
     "perception.depth": "DEP",
     "perception.rig": "RIG",
+    "control.policies.visual_servo": "VS",
+    "control.policies.normal_keeping": "NK",
+    "control.policies.distance_keeping": "DK",
+    "control.policies.stabilisation": "STB",
+    "control.policies.damping": "DMP",
+    "control.policies.integral": "INT",
+    "control.policies.hover": "HOV",
+    "mission": "MSN",
+    "mission_control": "MSC",
 }
 
 # Unit suffixes dropped from field names: the unit travels in the metadata, not the 16 characters.
-_UNIT_SUFFIXES = ("mps2", "mps", "radps", "deg", "rad", "px2", "px", "hz", "ms", "us", "s", "m")
+_UNIT_SUFFIXES = ("1ps3", "1ps2", "1ps", "mps2", "mps", "radps", "deg", "rad", "px2", "px", "hz", "ms", "us", "s", "m")
 
 ChangeCallback = Callable[[str, Any], None]
 
