@@ -11,5 +11,8 @@ Frames and conventions used throughout `flightd.vo`:
 
 Modules: `poses` (pure rigid-transform and quaternion maths), `dataset` (7-Scenes reader/writer),
 `synth` (procedural textured room and ray-cast renderer), `augment` (MbDA and sliding-window
-sub-sequences over frame indices).
+sub-sequences over frame indices), `estimator` (the relative-pose interface), `classical` (features +
+depth + PnP odometry), `learned` (the VbPET-style network through onnxruntime), `ukf` (visual-inertial
+UKF), `imusim` / `flightsim` / `evaluate` (offline evaluation), `vio`, `config` and `task` (the
+daemon's vision_odometry task).
 """
