@@ -103,7 +103,11 @@ async def until(gen: AsyncIterator[T], pred: Callable[[T], bool], timeout_s: flo
 async def test_mavsdk_flies_the_sim_north_in_offboard(tmp_path: Path) -> None:
     port, gcs_port = free_udp_port(), free_udp_port()
     log_path = tmp_path / "sim.log"
-    with sim_process(log_path, port, gcs_port) as proc:
+    # The default scene's wall stands 3 m north: flying 4 m north would put the 1 m end effector
+    # against it (the contact model stops the vehicle there), so this flight goes without it.
+    scenario = tmp_path / "open_field.yaml"
+    scenario.write_text("name: open_field\ncontact:\n  enabled: false\n")
+    with sim_process(log_path, port, gcs_port, "--scenario", str(scenario)) as proc:
         wait_for_log_line(log_path, "sim ready", proc, SIM_START_TIMEOUT_S)
         config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         async with Mavsdk(config) as mavsdk:
