@@ -638,7 +638,9 @@ class TargetTracker:
     # --- operator ----------------------------------------------------------------------------------
 
     def select(self, track_id: int | None) -> bool:
-        """Follow `track_id` while it lives (None: back to the first confirmed); False if unknown."""
+        """Follow `track_id` (None: back to the automatic selection); False if unknown. If the chosen
+        track is dropped, a new track within reacquire_radius_m of where it was is taken up again;
+        until then nothing else is followed (the mission's target-lost timeout decides)."""
         if track_id is None:
             self._operator_id = None
             self._lock_p_world = None

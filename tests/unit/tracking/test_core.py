@@ -440,12 +440,15 @@ def test_two_targets_give_two_tracks_with_stable_ids_and_operator_selection():
     # An unknown id is refused and changes nothing
     assert tr.select(99) is False
     assert tr.predict(4.0).track_id == other
-    # When the operator's target disappears, Then the default (first confirmed) takes over again
+    # When the operator's target disappears, Then nothing else is followed in its place (the
+    # tracker waits for it to reappear on the same spot) until the operator lets go
     gone = a if other == by_target["a"] else b
     stays = b if gone is a else a
     run(tr, HOVER, 2.0, lambda t, i: frame_of(t, HOVER, [stays], i), t0_s=4.005)
+    assert not tr.predict(6.0).valid and tr.status().tracks == 1
+    assert tr.select(None) is True
     est = tr.predict(6.0)
-    assert est.track_id != other and est.valid and tr.status().tracks == 1
+    assert est.track_id != other and est.valid and err_m(est.p_world_ned_m, stays) < 0.01
 
 
 def test_later_target_becomes_a_second_track_and_does_not_take_over():
