@@ -65,7 +65,43 @@ def camera_pose(rig: RigExtrinsics, s: Snapshot) -> tuple[np.ndarray, np.ndarray
     return T_world_cam, v_world, w_cam
 
 
-class SensorStreamer:
+class FrameServer:
+    """A TCP server the simulator's frame streams share: clients connect and only listen (they send
+    nothing; EOF means they left); `close()` drops them and the render pool. Subclasses set `cfg`
+    (with a `port`), `host`, `_pool`, `_clients`, `_server`, `port` and `client_label`."""
+
+    cfg: Any
+    host: str
+    _pool: ThreadPoolExecutor
+    _clients: set[asyncio.StreamWriter]
+    _server: asyncio.Server | None
+    port: int
+    client_label = "sensor client connected"
+
+    async def start(self) -> None:
+        self._server = await asyncio.start_server(self._on_client, self.host, self.cfg.port)
+        self.port = int(self._server.sockets[0].getsockname()[1])
+
+    async def close(self) -> None:
+        for w in list(self._clients):
+            w.close()
+        if self._server is not None:
+            self._server.close()
+            with contextlib.suppress(Exception):
+                await self._server.wait_closed()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    async def _on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._clients.add(writer)
+        log.info(self.client_label, peer=str(writer.get_extra_info("peername")))
+        try:
+            await reader.read()  # clients send nothing; EOF means they left
+        finally:
+            self._clients.discard(writer)
+            writer.close()
+
+
+class SensorStreamer(FrameServer):
     def __init__(
         self, scene: Scene, rig: RigExtrinsics, config: SensorStreamConfig, host: str = "127.0.0.1"
     ) -> None:
@@ -86,27 +122,6 @@ class SensorStreamer:
         self._server: asyncio.Server | None = None
         self.port = 0
 
-    async def start(self) -> None:
-        self._server = await asyncio.start_server(self._on_client, self.host, self.cfg.port)
-        self.port = int(self._server.sockets[0].getsockname()[1])
-
-    async def close(self) -> None:
-        for w in list(self._clients):
-            w.close()
-        if self._server is not None:
-            self._server.close()
-            with contextlib.suppress(Exception):
-                await self._server.wait_closed()
-        self._pool.shutdown(wait=False, cancel_futures=True)
-
-    async def _on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self._clients.add(writer)
-        log.info("sensor client connected", peer=str(writer.get_extra_info("peername")))
-        try:
-            await reader.read()  # clients send nothing; EOF means they left
-        finally:
-            self._clients.discard(writer)
-            writer.close()
 
     def tick(self, t_s: float, vehicle: Any, tilt_rad: float) -> None:
         """Called every physics step with the TRUE state; schedules renders that are due."""

@@ -15,7 +15,6 @@ whose origin sits at `room_origin_ned_m` in the sim's NED (same axes), so
 from __future__ import annotations
 
 import asyncio
-import contextlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -26,6 +25,7 @@ from flightd.log import get_logger
 from flightd.perception.extrinsics import make_T, rot_from_quat
 from flightd.schema import ConfigError, param
 from flightd.sensors.wire import FrameKind, encode_frame, pack_rgbd
+from flightd.sim.sensors import FrameServer
 
 log = get_logger("flightd.sim.vo_camera")
 
@@ -73,8 +73,10 @@ class _Snap:
     q_wxyz: tuple[float, float, float, float]
 
 
-class VoCameraStreamer:
+class VoCameraStreamer(FrameServer):
     """Renders the room from the true pose at camera rate and serves it to TCP clients."""
+
+    client_label = "vo camera client connected"
 
     def __init__(self, cfg: VoCameraConfig, seed: int, host: str = "127.0.0.1") -> None:
         from flightd.vo.dataset import Intrinsics
@@ -101,28 +103,6 @@ class VoCameraStreamer:
 
     def T_room_cam(self, p_ned_m: Any, q_wxyz: Any) -> np.ndarray:
         return self.T_room_ned @ make_T(rot_from_quat(tuple(q_wxyz)), p_ned_m) @ self.T_body_cam
-
-    async def start(self) -> None:
-        self._server = await asyncio.start_server(self._on_client, self.host, self.cfg.port)
-        self.port = int(self._server.sockets[0].getsockname()[1])
-
-    async def close(self) -> None:
-        for w in list(self._clients):
-            w.close()
-        if self._server is not None:
-            self._server.close()
-            with contextlib.suppress(Exception):
-                await self._server.wait_closed()
-        self._pool.shutdown(wait=False, cancel_futures=True)
-
-    async def _on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self._clients.add(writer)
-        log.info("vo camera client connected", peer=str(writer.get_extra_info("peername")))
-        try:
-            await reader.read()  # clients send nothing; EOF means they left
-        finally:
-            self._clients.discard(writer)
-            writer.close()
 
     def tick(self, t_s: float, vehicle: Any, tilt_rad: float = 0.0) -> None:
         """Called every physics step with the TRUE state; schedules the render when due."""
