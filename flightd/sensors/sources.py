@@ -93,6 +93,43 @@ class FrameSourceBase:
         return {"rgb": self.rgb.as_dict(), "tof": self.tof.as_dict()}
 
 
+async def follow_frame_stream(
+    host: str,
+    port: int,
+    label: str,
+    connected: Callable[[], FrameDecoder],
+    on_frame: Callable[[Any], object],
+) -> None:
+    """Follow one of the simulator's TCP frame streams forever: connect (retrying), feed every
+    decoded frame to `on_frame`, reconnect after the simulator goes away. `connected()` is called on
+    each connection and returns the fresh decoder for it. Logs "<label> connected / read failed /
+    disconnected; retrying"."""
+    while True:
+        try:
+            async with asyncio.timeout(SIM_CONNECT_TIMEOUT_S):
+                reader, writer = await asyncio.open_connection(host, port)
+        except (OSError, TimeoutError):
+            await asyncio.sleep(RECONNECT_S)
+            continue
+        decoder = connected()
+        log.info(f"{label} connected", host=host, port=port)
+        try:
+            while True:
+                data = await reader.read(1 << 20)
+                if not data:
+                    break
+                for f in decoder.feed(data):
+                    on_frame(f)
+        except OSError as e:
+            log.warning(f"{label} read failed", error=str(e))
+        finally:
+            writer.close()
+            with contextlib.suppress(OSError):
+                await writer.wait_closed()
+        log.warning(f"{label} disconnected; retrying")
+        await asyncio.sleep(RECONNECT_S)
+
+
 class SimSensorClient(FrameSourceBase):
     def __init__(
         self, bus: Bus, host: str, port: int, now_s: Callable[[], float], rate_hz: float = 30.0
@@ -102,35 +139,19 @@ class SimSensorClient(FrameSourceBase):
         self.decoder = FrameDecoder()
         self.connects = 0
 
+    def _connected(self) -> FrameDecoder:
+        self.connects += 1
+        self.decoder = FrameDecoder()
+        return self.decoder
+
+    def on_frame(self, f: Any) -> None:
+        if f.kind is FrameKind.RGB:
+            self.deliver_rgb(f.frame_id, f.t_s, f.array, f.extra.get("arm_angle_rad"))
+        elif f.kind is FrameKind.TOF:
+            self.deliver_tof(f.frame_id, f.t_s, f.array)
+
     async def run(self) -> None:
-        while True:
-            try:
-                async with asyncio.timeout(SIM_CONNECT_TIMEOUT_S):
-                    reader, writer = await asyncio.open_connection(self.host, self.port)
-            except (OSError, TimeoutError):
-                await asyncio.sleep(RECONNECT_S)
-                continue
-            self.connects += 1
-            log.info("sim sensors connected", host=self.host, port=self.port)
-            self.decoder = FrameDecoder()
-            try:
-                while True:
-                    data = await reader.read(1 << 20)
-                    if not data:
-                        break
-                    for f in self.decoder.feed(data):
-                        if f.kind is FrameKind.RGB:
-                            self.deliver_rgb(f.frame_id, f.t_s, f.array, f.extra.get("arm_angle_rad"))
-                        elif f.kind is FrameKind.TOF:
-                            self.deliver_tof(f.frame_id, f.t_s, f.array)
-            except OSError as e:
-                log.warning("sim sensors read failed", error=str(e))
-            finally:
-                writer.close()
-                with contextlib.suppress(OSError):
-                    await writer.wait_closed()
-            log.warning("sim sensors disconnected; retrying")
-            await asyncio.sleep(RECONNECT_S)
+        await follow_frame_stream(self.host, self.port, "sim sensors", self._connected, self.on_frame)
 
 
 class OpenCVCamera(FrameSourceBase):
@@ -340,32 +361,13 @@ class SimRgbdClient(RgbdSourceBase):
             return False
         return self.deliver_rgbd(f.frame_id, f.t_s, parts[0], parts[1], (int(k[0]), int(k[1]), *map(float, k[2:])))  # type: ignore[arg-type]
 
+    def _connected(self) -> FrameDecoder:
+        self.connects += 1
+        self.decoder = FrameDecoder()
+        return self.decoder
+
     async def run(self) -> None:
-        while True:
-            try:
-                async with asyncio.timeout(SIM_CONNECT_TIMEOUT_S):
-                    reader, writer = await asyncio.open_connection(self.host, self.port)
-            except (OSError, TimeoutError):
-                await asyncio.sleep(RECONNECT_S)
-                continue
-            self.connects += 1
-            log.info("sim rgbd connected", host=self.host, port=self.port)
-            self.decoder = FrameDecoder()
-            try:
-                while True:
-                    data = await reader.read(1 << 20)
-                    if not data:
-                        break
-                    for f in self.decoder.feed(data):
-                        self.on_frame(f)
-            except OSError as e:
-                log.warning("sim rgbd read failed", error=str(e))
-            finally:
-                writer.close()
-                with contextlib.suppress(OSError):
-                    await writer.wait_closed()
-            log.warning("sim rgbd disconnected; retrying")
-            await asyncio.sleep(RECONNECT_S)
+        await follow_frame_stream(self.host, self.port, "sim rgbd", self._connected, self.on_frame)
 
 
 class SevenScenesReplay(RgbdSourceBase):
