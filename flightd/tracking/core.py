@@ -503,7 +503,6 @@ class TargetTracker:
         self._next_id = 1
         self._operator_id: int | None = None
         self._lock_p_world: FloatArray | None = None  # where a dropped chosen track was (re-acquire)
-        self._tracks_dropped_p: dict[int, FloatArray] = {}
         self._auto_id: int | None = None  # nearest_aim's sticky choice
         self._ever_found = False
         self._cand_t: deque[float] = deque()
@@ -860,17 +859,14 @@ class TargetTracker:
                 self._drop(tid, ResetReason.LEFT_FOV)
 
     def _drop(self, track_id: int, reason: ResetReason) -> None:
-        self._tracks_dropped_p[track_id] = self._tracks[track_id].p_world_m.copy()
-        del self._tracks[track_id]
+        dropped = self._tracks.pop(track_id)
         self._resets[reason.value] += 1
         self._last_reset_reason = reason.value
         if self._operator_id == track_id:
             # The choice lived with its track; where it was is kept, so a track re-initialised on
             # the same spot is taken up again (a close-range dropout must not switch targets).
-            tr = self._tracks_dropped_p.pop(track_id, None)
             self._operator_id = None
-            if tr is not None:
-                self._lock_p_world = tr
+            self._lock_p_world = dropped.p_world_m.copy()
 
     def _drop_all(self, reason: ResetReason) -> None:
         for tid in list(self._tracks):
@@ -878,9 +874,11 @@ class TargetTracker:
         self._cand_t.clear()
         self._cand_p.clear()
         self._cand_since_t_s = None
+        # Everything is forgotten (operator reset, or the odometry's world frame went unusable):
+        # a remembered spot to re-acquire means nothing any more.
+        self._lock_p_world = None
 
     def _selected(self) -> _Track | None:
-        self._tracks_dropped_p.clear()
         if self._operator_id is not None and self._operator_id in self._tracks:
             return self._tracks[self._operator_id]
         if self._lock_p_world is not None:

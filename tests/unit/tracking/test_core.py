@@ -596,3 +596,16 @@ def test_a_chosen_track_that_drops_out_is_taken_up_again_on_the_same_spot_not_sw
     run(tr, HOVER, 2.0, lambda t, i: det.frame(t, i, HOVER, [ahead, aside]), t0_s=3.505)
     est = tr.predict(5.5)
     assert est.valid and err_m(est.p_world_ned_m, ahead) < 0.03 and est.track_id != chosen.track_id
+
+
+def test_an_operator_reset_forgets_the_chosen_spot_too():
+    ahead = target_ahead(1.5, HOVER)
+    det = DetectorModel(tp_rate=1.0, outliers_per_frame=0.0, rng=np.random.default_rng(7))
+    tr = TargetTracker(TrackerConfig(init_window_s=0.5))
+    run(tr, HOVER, 2.0, lambda t, i: det.frame(t, i, HOVER, [ahead]))
+    assert tr.select(tr.predict(2.0).track_id)
+    tr.reset()
+    aside = target_ahead(1.5, HOVER, offset_ey_m=0.3)
+    run(tr, HOVER, 2.0, lambda t, i: det.frame(t, i, HOVER, [aside]), t0_s=2.005)
+    est = tr.predict(4.0)
+    assert est.valid and err_m(est.p_world_ned_m, aside) < 0.03  # not waiting for the old spot
