@@ -223,14 +223,12 @@ class ControlCore:
         if self.mode is ControlMode.ACTIVE and fresh is not None:
             assert self.runner is not None
             ref = self.runner.update(t_s, fresh.p_ned_m, dt)
-            if ref.mission and self.mission is not None:
-                sp, mission_out = self._mission_step(t_s, fresh, link_ok, world)
-            elif ref.mission:
+            if ref.mission and self.mission is None:
                 ref = replace(
                     ref, mission=False, failed="plan has a mission step but no mission controller (perception off)"
                 )
             if ref.mission:
-                pass
+                sp, mission_out = self._mission_step(t_s, fresh, link_ok, world)
             elif ref.failed:
                 changed |= self._enter_hold(ref.failed, fresh)
             elif ref.land:

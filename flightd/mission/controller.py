@@ -163,7 +163,6 @@ class MissionController:
         limits: Limits,
         config: MissionControlConfig | None = None,
         resolve_config: ResolveConfig | None = None,
-        mass_kg: float = 1.0,
     ) -> None:
         self.cfg = config or MissionControlConfig()
         self.mission_cfg = mission
@@ -174,7 +173,6 @@ class MissionController:
         self.rig = rig
         self.limits = limits
         self.resolve_cfg = resolve_config or ResolveConfig()
-        self.mass_kg = mass_kg
         self.plane: PlaneBody | None = None
         self._plane_t_s = -math.inf
         self.q_cmd: Quat | None = None
@@ -332,7 +330,7 @@ class MissionController:
         hover = self.policies.get("hover")
         if isinstance(hover, PositionHold):
             owned = owned_projector(others, weights, hover.cfg.owned_threshold)
-            outputs.append(hover(_with_owned(inp, owned)))
+            outputs.append(hover(replace(inp, owned_linear_body=owned)))
         a_star, debug = resolve(outputs, weights, self.resolve_cfg)
         sp = self._setpoint(t_s, odom, R_wb, a_star, dt, mo)
         out = ControllerOutput(sp, mo, debug, tuple(outputs), wall_d, align, contact, a_star, lock)
@@ -456,10 +454,6 @@ class MissionController:
             "rejected": dict(last.debug.rejected),
             "clamped": list(last.debug.clamped),
         }
-
-
-def _with_owned(inp: PolicyInputs, owned: FloatArray) -> PolicyInputs:
-    return replace(inp, owned_linear_body=owned)
 
 
 def _r(x: float) -> float | None:

@@ -85,12 +85,10 @@ class WallContact:
         scene: SceneConfig,
         rig: RigExtrinsics,
         arm_angle_rad: Callable[[], float],
-        mass_kg: float,
     ) -> None:
         self.cfg = cfg
         self.rig = rig
         self.arm_angle_rad = arm_angle_rad
-        self.mass_kg = mass_kg
         self.T_world_wall = wall_frame(scene.wall)
         self.R_wall_world = self.T_world_wall[:3, :3].T
         self.o_world = self.T_world_wall[:3, 3].copy()

@@ -163,7 +163,6 @@ async def _run(args: argparse.Namespace, scenario: Scenario, truth: TextIO | Non
                 scenario.scene,
                 RigExtrinsics(scenario.rig),
                 lambda: ap.servo.angle_rad,
-                scenario.vehicle.mass_kg,
             )
         )
     server = SimServer(

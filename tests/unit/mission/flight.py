@@ -52,7 +52,7 @@ def fly(
     wind = type(sc.wind)(**{**sc.wind.__dict__, "gust_std_mps": gust_std_mps})
     veh_cfg = type(sc.vehicle)(**{**sc.vehicle.__dict__, "initial_p_ned_m": start_p_ned_m})
     rig = RigExtrinsics(sc.rig)
-    contact = WallContact(ContactConfig(), sc.scene, rig, lambda: 0.0, veh_cfg.mass_kg)
+    contact = WallContact(ContactConfig(), sc.scene, rig, lambda: 0.0)
     veh = Vehicle(veh_cfg, wind, sc.odometry, seed=seed, contact_force=contact)
     lim = limits or Limits(max_accel_mps2=3.0, max_velocity_mps=1.0, max_tilt_rad=math.radians(30), max_altitude_m=10.0)
     ctrl = MissionController(
@@ -61,7 +61,6 @@ def fly(
         rig,
         lim,
         MissionControlConfig(),
-        mass_kg=veh_cfg.mass_kg,
     )
     rng = np.random.default_rng(seed)
     hole_w = contact.hole_centres_world()[0]

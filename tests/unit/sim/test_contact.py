@@ -14,7 +14,7 @@ LEVEL = (1.0, 0.0, 0.0, 0.0)
 def _contact() -> tuple[WallContact, np.ndarray]:
     sc = Scenario()
     rig = RigExtrinsics(sc.rig)
-    c = WallContact(ContactConfig(), sc.scene, rig, lambda: 0.0, sc.vehicle.mass_kg)
+    c = WallContact(ContactConfig(), sc.scene, rig, lambda: 0.0)
     tip_b = rig.p_tip_body(0.0)
     return c, tip_b
 
@@ -68,7 +68,7 @@ def test_the_truth_record_is_plain_json() -> None:
     sc = Scenario()
     ap = Autopilot(sc, seed=0)
     rig = RigExtrinsics(sc.rig)
-    ap.attach_contact(WallContact(ContactConfig(), sc.scene, rig, lambda: 0.0, sc.vehicle.mass_kg))
+    ap.attach_contact(WallContact(ContactConfig(), sc.scene, rig, lambda: 0.0))
     ap.vehicle.contact_force(ap.vehicle.p_ned_m, (0.0, 0.0, 0.0), LEVEL)  # type: ignore[misc]
     rec = ap.truth_record()
     assert json.loads(json.dumps(rec))["touching"] is False
