@@ -7,11 +7,14 @@ tools/bench.py perception [--json] [--repeats N] [--model PATH]
     and 640 input (the shipped model when it matches, else a YOLOv8n-shaped stand-in), fusion_ms for
     a 640x480 ToF cloud rendered by the scene, normal_ms (plane fit), and pipeline_hz of the whole
     chain at the default profile (blob detector + full fusion + 3D lift, one core).
-tools/bench.py tracking [--json] [--seconds S] [--update M]
+tools/bench.py tracking [--json] [--seconds S] [--update M] [--scenario all|thesis|distractors|all_tracked]
     the target estimator on a synthetic hover 1.5 m from the wall: odometry at 200 Hz, a detection
     batch (1 true + 8 outliers) at 10 Hz. Median us per odometry sample (on_odometry + predict,
     odom_us), per detection batch (detect_us), the longest single call of either (max_call_us,
-    track initialisation included) and the median of the mission controller's step (mission_us).
+    track initialisation included), means and p99s, and the median of the mission controller's step
+    (mission_us). Scenarios (TRACKING_SCENARIOS): `thesis` (the outliers fall anywhere, as the
+    thesis's blob detector's did: the floors' setting, printed at the top level), `distractors`
+    (they repeat at fixed spots) and `all_tracked` (each repeating one is tracked too).
 tools/bench.py loop [...]      the 200 Hz control-loop period benchmark (tools/bench_loop.py)
 tools/bench.py link [...]      MAVLink loopback throughput (tools/bench_link.py)
 """
@@ -129,7 +132,17 @@ def perception(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-def tracking(args: argparse.Namespace) -> dict[str, Any]:
+TRACKING_SCENARIOS = {
+    # thesis 4.2: the blob detector's ~8.5 outliers per true detection fall anywhere on the wall
+    "thesis": "1 true + 8 outliers drawn anywhere on the visible wall each frame, default tracker",
+    # look-alikes that repeat (screw holes, dark dots): tracks of their own, up to max_tracks (4)
+    "distractors": "1 true + 8 look-alikes at fixed spots, default tracker (max_tracks 4)",
+    # the heaviest case: every detection confirms a track of its own each frame
+    "all_tracked": "1 true + 8 look-alikes at fixed spots, max_tracks 16: 9 track updates per frame",
+}
+
+
+def tracking_run(scenario: str, seconds: float, update: str | None, seed: int) -> dict[str, Any]:
     import math
 
     import numpy as np
@@ -142,21 +155,24 @@ def tracking(args: argparse.Namespace) -> dict[str, Any]:
     from flightd.perception.extrinsics import RigExtrinsics, apply_T, inv_T
     from flightd.tracking.core import TargetTracker, TrackerConfig
 
-    rng = np.random.default_rng(args.seed)
+    rng = np.random.default_rng(seed)
     rig = RigExtrinsics()
     T_bc = rig.T_body_cam(0.0)
     T_cb = inv_T(T_bc)
-    cfg = TrackerConfig(update=args.update, max_tracks=16) if args.update else TrackerConfig(max_tracks=16)
+    kw: dict[str, Any] = {"update": update} if update else {}
+    if scenario == "all_tracked":
+        kw["max_tracks"] = 16
+    cfg = TrackerConfig(**kw)
     tracker = TargetTracker(cfg)
     hole_w = np.array([1.5, 0.0, -1.5])
-    outliers_w = np.column_stack(
+    fixed_outliers_w = np.column_stack(
         [np.full(8, 1.5), rng.uniform(-0.8, 0.8, 8), -1.5 + rng.uniform(-0.6, 0.6, 8)]
     )
     odom_us: list[float] = []
     detect_us: list[float] = []
     mission_us: list[float] = []
     ctrl = MissionController(MissionConfig(), PoliciesConfig(), rig, Limits(3.0, 1.0, math.radians(30), 10.0))
-    n = int(args.seconds * 200)
+    n = int(seconds * 200)
     fid = 0
     for k in range(n):
         t = k / 200.0
@@ -167,12 +183,19 @@ def tracking(args: argparse.Namespace) -> dict[str, Any]:
         est = tracker.predict(t)
         odom_us.append((time.perf_counter() - t0) * 1e6)
         if k % 20 == 0:
+            if scenario == "thesis":
+                outliers_w = np.column_stack(
+                    [np.full(8, 1.5), rng.uniform(-0.75, 0.75, 8), -1.5 + rng.uniform(-0.75, 0.75, 8)]
+                )
+            else:
+                outliers_w = fixed_outliers_w
             pts = []
             for q in (hole_w + rng.normal(0, 0.005, 3), *outliers_w):
                 pc = apply_T(T_cb, q - np.asarray(p))
-                pts.append(TargetPoint(tuple(pc), True, 0.0, 0.0, 1.0))
+                pts.append(TargetPoint(tuple(pc.tolist()), True, 0.0, 0.0, 1.0))
+            dets = Detections3D(t, fid, tuple(pts))
             t0 = time.perf_counter()
-            tracker.on_detections(Detections3D(t, fid, tuple(pts)), T_bc)
+            tracker.on_detections(dets, T_bc)
             detect_us.append((time.perf_counter() - t0) * 1e6)
             fid += 1
             ctrl.on_plane(WallPlane(t, (0.0, 0.0, -1.0), 1.5 - 0.45 - p[0], 0.9, True), 0.0)
@@ -181,18 +204,30 @@ def tracking(args: argparse.Namespace) -> dict[str, Any]:
             t0 = time.perf_counter()
             ctrl.step(t, odo, est, 0.0, 0.0, True, cmds)
             mission_us.append((time.perf_counter() - t0) * 1e6)
+    st = tracker.status()
     return {
         "update": cfg.update,
         "odom_us": round(statistics.median(odom_us), 2),
         "detect_us": round(statistics.median(detect_us), 2),
         "max_call_us": round(max(max(odom_us), max(detect_us)), 1),
+        "odom_mean_us": round(statistics.fmean(odom_us), 2),
+        "detect_mean_us": round(statistics.fmean(detect_us), 2),
         "odom_p99_us": round(float(np.percentile(odom_us, 99)), 2),
         "detect_p99_us": round(float(np.percentile(detect_us, 99)), 2),
         "mission_us": round(statistics.median(mission_us), 1),
         "odometry_samples": len(odom_us),
         "detection_batches": len(detect_us),
-        "tracks": tracker.status().tracks,
+        "tracks": st.tracks,
+        "selected_error_m": round(math.dist(est.p_world_ned_m, hole_w.tolist()), 4) if est.valid else None,
     }
+
+
+def tracking(args: argparse.Namespace) -> dict[str, Any]:
+    """The floor scenario's figures at the top level (thesis), every scenario under `scenarios`."""
+    names = list(TRACKING_SCENARIOS) if args.scenario == "all" else [args.scenario]
+    runs = {name: tracking_run(name, args.seconds, args.update, args.seed) for name in names}
+    head = runs.get("thesis", runs[names[0]])
+    return {"scenario": "thesis" if "thesis" in runs else names[0], **head, "scenarios": runs}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -205,6 +240,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("what", choices=("perception", "tracking", "loop", "link"))
     ap.add_argument("--seconds", type=float, default=30.0, help="tracking: simulated seconds")
     ap.add_argument("--update", default=None, help="tracking: update method (default: the profile default)")
+    ap.add_argument(
+        "--scenario", default="all", choices=("all", *TRACKING_SCENARIOS), help="tracking: detection stream"
+    )
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--model", default=None, help="ONNX detector to time (default: the shipped model)")

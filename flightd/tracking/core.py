@@ -36,14 +36,18 @@ world frame that is:
 
 Initialisation (thesis A.4). Unassigned detections of the last `init_window_s` are kept in the world
 frame; the densest one by Gaussian KDE, density(x_i) = sum_j exp(-|x_i - x_j|^2 / (2 h^2)), is
-refined by mean shift to the density mode, x <- sum_j K(x - x_j) x_j / sum_j K(x - x_j); the points
-within h of it form the cluster. A cluster of at least `init_min_points` starts a tentative
-track; repeated for several targets.
+refined by mean shift to the density mode, x <- sum_j K(x - x_j) x_j / sum_j K(x - x_j) (over the
+points within 4 h: farther kernels weigh < 4e-4); the points within h of it form the cluster. A
+cluster of at least `init_min_points` (counted around the densest point first, then around the
+mode) starts a tentative track; repeated for several targets. Each point's density is kept up to
+date as points come and go (O(c M) for c of them, never the O(M^2) pass), and new points are folded
+in every INITIALISE_PERIOD_S (0.2 s): one fold of 2-3 frames costs the numpy calls of one.
 
 Gating (thesis 3.1.3 and its outlook). Per track and detection, a normalised distance g <= 1 passes:
     fixed:        g = |z - x| / r0
     proportional: g = |z - x| / max(r0, k d)           d: camera-to-estimate range
-    mahalanobis:  g = sqrt((z - x)^T S^-1 (z - x)) / n_sigma,  S = P + R(d)
+    mahalanobis:  g = sqrt((z - x)^T S^-1 (z - x)) / n_sigma,  S = P + Q dt + R(d)
+Every P here is a multiple of I (below), so each gate is a sphere: g = |z - x| / radius.
 Each track takes the closest passing detection (the thesis's naive choice), greedily by g over all
 tracks so that no detection confirms two tracks.
 
@@ -57,14 +61,25 @@ Updates (`update`), over the last `history_n` confirming detections h_i (world f
 - kde_average: x = sum w_i h_i / sum w_i, w_i = sum_j K(h_i - h_j),  P = R sum w^2 / (sum w)^2
 - kalman:      static target, filterpy KalmanFilter: F = I, Q = q dt I (random walk: odometry
                drift), H = I, R = sigma(d)^2 I.
+P0 = R / n, Q and R are multiples of I and F = H = I, so P stays one: each track carries a single
+variance, and the Kalman filter runs in its exact scalar form (tests check it against filterpy's
+KalmanFilter, which costs ~24 us per update here, more than a whole detection batch may).
 
 Reset. A track is dropped when no detection confirms it for `confirm_timeout_s`, when its
 estimate stays outside the camera's field of view for `fov_timeout_s`; all tracks are dropped when
 odometry is older than `odometry_timeout_s` (or has a gap that long) or, in `world_fixed`, resets.
+The timeouts are checked on every call, in O(1) unless one is due; the field of view of the followed
+track on every prediction, of the others with every camera frame (with or without detections).
 
 Selection. Tracks carry stable ids (1, 2, ...). The followed target is the operator's choice
-(`select(track_id)`) while that track lives, else the first confirmed live track. The estimate's
-state goes NEVER_SEEN -> FOUND -> RECENTLY_LOST (ArduPilot precland's TargetState).
+(`select(track_id)`) while that track lives, else the first confirmed live track (or, with
+`nearest_aim`, the one nearest the aim). The choice is made when tracks, choices or (with every
+frame) the view change, not per prediction. The estimate's state goes NEVER_SEEN -> FOUND ->
+RECENTLY_LOST (ArduPilot precland's TargetState).
+
+Cost (tools/bench.py tracking): the odometry path (on_odometry + predict) is plain float arithmetic
+on tuples, no numpy: a numpy call on a 3-vector costs as much as fifty float operations. Detection
+batches use floats for the handful of points and tracks, numpy only for the candidates' KDE.
 
 Bad data never raises: invalid or non-finite points, unusable T_body_cam, implausible odometry
 and detections without a pose are ignored and counted in `status()`. Bad configuration raises
@@ -76,18 +91,14 @@ from __future__ import annotations
 import bisect
 import enum
 import math
-from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
-from flightd.geometry import q_conj, q_from_rotvec, q_mul, q_normalized, q_rotate, q_to_rotvec
+from flightd.geometry import q_conj, q_from_rotvec, q_mul, q_normalized, q_rotate
 from flightd.msgs import Detections3D, Odometry, Quat, Vec3
-from flightd.perception.extrinsics import rot_from_quat
 from flightd.schema import ConfigError, check_fields, param
 
 FloatArray = NDArray[np.float64]
@@ -97,6 +108,14 @@ NAN3: Vec3 = (math.nan, math.nan, math.nan)
 # KDE initialisation is O(M^2) in the candidates; 512 points keep it near 1 ms and cover 1.5 s of a
 # blob detector with ~8.5 outliers per true detection at 10 Hz (~140 points). Oldest dropped first.
 MAX_CANDIDATES = 512
+# The candidates' KDE is brought up to date and the initialisation checked this often (and when this
+# many detections wait): the numpy calls of one update cost as much for 8 points as for 40, so
+# folding 2-3 frames at once keeps detection batches cheap; a track starts <= 0.2 s later.
+INITIALISE_PERIOD_S = 0.2
+MAX_PENDING = 64
+# Tracks started per fold: each costs ~0.1 ms (mean shift, history), and nine look-alikes appearing at
+# once must not block the odometry path for a millisecond; the rest start at the next folds.
+MAX_SPAWNS_PER_FOLD = 3
 # Samples of the pose history, whatever pose_history_s says: 10 s at 400 Hz bounds memory.
 MAX_POSE_SAMPLES = 4096
 # Mean-shift refinement of the densest sample: stop after this many steps or a smaller move.
@@ -305,22 +324,25 @@ def rigid_body_velocity_frd(
     )
 
 
+def _sq_dists(a: FloatArray, b: FloatArray) -> FloatArray:
+    """|a_i - b_j|^2 for (n, 3) and (m, 3) -> (n, m)."""
+    d = a[:, None, :] - b[None, :, :]
+    return np.einsum("ijk,ijk->ij", d, d)
+
+
 def kde_density(points_m: ArrayLike, bandwidth_m: float) -> FloatArray:
     """Unnormalised Gaussian KDE at each point: sum_j exp(-|x_i - x_j|^2 / (2 h^2))."""
     x = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-    d2 = np.sum((x[:, None, :] - x[None, :, :]) ** 2, axis=-1)
-    return np.exp(-0.5 * d2 / (bandwidth_m * bandwidth_m)).sum(axis=1)
+    return np.exp(_sq_dists(x, x) * (-0.5 / (bandwidth_m * bandwidth_m))).sum(axis=1)
 
 
-def kde_mode(points_m: ArrayLike, bandwidth_m: float) -> FloatArray:
-    """The densest point (KDE), refined by mean shift to the mode of the density; (3,) or NaN."""
-    x = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-    if len(x) == 0:
-        return np.full(3, np.nan)
-    m = x[int(np.argmax(kde_density(x, bandwidth_m)))]
-    # The densest sample carries one detection's noise; mean shift moves it to the density peak.
+def _mean_shift(x: FloatArray, start: FloatArray, bandwidth_m: float) -> FloatArray:
+    # x <- sum_j K(x - x_j) x_j / sum_j K(x - x_j), from a sample (whose own kernel keeps sum > 0)
+    m = start
+    c = -0.5 / (bandwidth_m * bandwidth_m)
     for _ in range(MEAN_SHIFT_STEPS):
-        k = np.exp(-0.5 * np.sum((x - m) ** 2, axis=1) / (bandwidth_m * bandwidth_m))
+        d = x - m
+        k = np.exp(np.einsum("ij,ij->i", d, d) * c)
         m_next = k @ x / k.sum()
         moved = float(np.linalg.norm(m_next - m))
         m = m_next
@@ -329,27 +351,53 @@ def kde_mode(points_m: ArrayLike, bandwidth_m: float) -> FloatArray:
     return m
 
 
-def _finite(v: tuple[float, ...], n: int, bound: float = math.inf) -> bool:
-    """n real numbers, each finite and of magnitude at most `bound`."""
-    return len(v) == n and all(isinstance(c, int | float) and math.isfinite(c) and abs(c) <= bound for c in v)
+def kde_mode(points_m: ArrayLike, bandwidth_m: float) -> FloatArray:
+    """The densest point (KDE), refined by mean shift to the mode of the density; (3,) or NaN."""
+    x = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    if len(x) == 0:
+        return np.full(3, np.nan)
+    # The densest sample carries one detection's noise; mean shift moves it to the density peak.
+    return _mean_shift(x, x[int(np.argmax(kde_density(x, bandwidth_m)))], bandwidth_m)
 
 
-def _slerp(q0: Quat, q1: Quat, s: float) -> Quat:
-    # q = q0 exp(s log(q0^-1 q1)), shortest path
-    r = q_to_rotvec(q_mul(q_conj(q0), q1))
-    return q_normalized(q_mul(q0, q_from_rotvec(s * r[0], s * r[1], s * r[2])))
+def rot9(q: Quat) -> tuple[float, ...]:
+    """Row-major rotation matrix of a unit quaternion (w, x, y, z), body -> world, as 9 floats."""
+    w, x, y, z = q
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    return (
+        1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy),
+        2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
+        2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy),
+    )  # fmt: skip
 
 
-def _vec3(a: ArrayLike) -> Vec3:
-    a = np.asarray(a, dtype=np.float64)
-    return (float(a[0]), float(a[1]), float(a[2]))
+def _nlerp(q0: Quat, q1: Quat, s: float) -> Quat:
+    # Normalised linear interpolation on the shorter arc: between two odometry samples (<= 0.1 s,
+    # a few degrees) it differs from slerp by far less than the attitude's own noise.
+    if q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3] < 0.0:
+        q1 = (-q1[0], -q1[1], -q1[2], -q1[3])
+    return q_normalized(
+        (
+            q0[0] + s * (q1[0] - q0[0]),
+            q0[1] + s * (q1[1] - q0[1]),
+            q0[2] + s * (q1[2] - q0[2]),
+            q0[3] + s * (q1[3] - q0[3]),
+        )
+    )
+
+
+def _floats(v: Any, n: int) -> tuple[float, ...]:
+    """n real numbers as floats; TypeError / ValueError for anything else (complex, str, wrong length)."""
+    if len(v) != n:
+        raise ValueError(f"{n} numbers expected, got {len(v)}")
+    return tuple(map(float, v))
 
 
 # --- pose history -----------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
-class _Pose:
+class _Pose(NamedTuple):
     """Body pose in the tracker's world frame, with the velocity and rates to extrapolate it."""
 
     t_s: float
@@ -379,25 +427,26 @@ class _PoseHistory:
     def push(self, pose: _Pose) -> None:
         self.t.append(pose.t_s)
         self.poses.append(pose)
-        cut = bisect.bisect_left(self.t, pose.t_s - self.span_s)
-        cut = max(cut, len(self.t) - MAX_POSE_SAMPLES)
-        if cut > 0:
+        # Samples arrive in order, so the check of the oldest is O(1) and the cut usually one sample.
+        if self.t[0] < pose.t_s - self.span_s or len(self.t) > MAX_POSE_SAMPLES:
+            cut = max(bisect.bisect_left(self.t, pose.t_s - self.span_s), len(self.t) - MAX_POSE_SAMPLES)
             del self.t[:cut]
             del self.poses[:cut]
 
     def at(self, t_s: float) -> _Pose | None:
-        if not self.poses or not math.isfinite(t_s) or t_s < self.t[0]:
+        if not self.poses or not t_s >= self.t[0]:  # `not >=`: NaN too
             return None
         last = self.poses[-1]
         if t_s >= last.t_s:
             dt = t_s - last.t_s
+            if dt == 0.0:
+                return last
             if dt > self.max_extrapolation_s:
                 return None
             # first order: p + v dt, q exp(w dt) (w in the body)
-            p = tuple(pi + vi * dt for pi, vi in zip(last.p_world_m, last.v_world_mps, strict=True))
-            w = last.w_frd_radps
+            p, v, w = last.p_world_m, last.v_world_mps, last.w_frd_radps
             q = q_normalized(q_mul(last.q_world_body, q_from_rotvec(w[0] * dt, w[1] * dt, w[2] * dt)))
-            return _Pose(t_s, p, q, last.v_world_mps, w)  # type: ignore[arg-type]
+            return _Pose(t_s, (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt), q, v, w)
         i = bisect.bisect_right(self.t, t_s)
         a, b = self.poses[i - 1], self.poses[i]
         s = (t_s - a.t_s) / (b.t_s - a.t_s)
@@ -408,81 +457,252 @@ class _PoseHistory:
         return _Pose(
             t_s,
             lerp(a.p_world_m, b.p_world_m),
-            _slerp(a.q_world_body, b.q_world_body, s),
+            _nlerp(a.q_world_body, b.q_world_body, s),
             lerp(a.v_world_mps, b.v_world_mps),
             lerp(a.w_frd_radps, b.w_frd_radps),
         )
 
 
-# --- tracks and update methods ----------------------------------------------------------------------
+# --- tracks and the update methods ------------------------------------------------------------------
+#
+# Every update keeps P a multiple of I: P0 = R / n, Q = q dt I and R = sigma(d)^2 I are, and F = H = I
+# (a static target in the world frame) keep it so. So each method carries one variance, and the
+# Kalman filter is exactly its scalar form (tests/unit/tracking checks it against filterpy's
+# KalmanFilter). Plain floats throughout: a frame confirms several tracks, and a numpy call on a 3-vector
+# costs as much as fifty float operations.
+
+
+class _Update:
+    """One track's update method: a ring of the last `n` confirming detections and the estimate."""
+
+    def __init__(self, n: int, cfg: TrackerConfig) -> None:
+        self.n = n
+        self.cfg = cfg
+        self.h: list[Vec3] = []  # ring of confirming detections, world m
+        self.r: list[float] = []  # their isotropic variances sigma(d)^2
+        self.head = 0  # the ring's oldest entry, once full
+
+    def _push(self, z: Vec3, r_m2: float) -> int:
+        """Store z in the ring; returns its index."""
+        if len(self.h) < self.n:
+            self.h.append(z)
+            self.r.append(r_m2)
+            return len(self.h) - 1
+        i = self.head
+        self.head = (i + 1) % self.n
+        self.h[i] = z
+        self.r[i] = r_m2
+        return i
+
+    def seed(self, points: list[Vec3], r_m2: float) -> None:
+        """A new track's history, oldest first (the estimate itself is set by the caller)."""
+        for z in points:
+            self._push(z, r_m2)
+
+    def update(self, x: Vec3, var: float, z: Vec3, r_m2: float, dt_s: float) -> tuple[Vec3, float]:
+        raise NotImplementedError
+
+
+class _Replace(_Update):
+    def update(self, x: Vec3, var: float, z: Vec3, r_m2: float, dt_s: float) -> tuple[Vec3, float]:
+        return z, r_m2  # x = z, P = R
+
+
+class _Average(_Update):
+    def update(self, x: Vec3, var: float, z: Vec3, r_m2: float, dt_s: float) -> tuple[Vec3, float]:
+        self._push(z, r_m2)
+        h, k = self.h, 1.0 / len(self.h)
+        sx = sy = sz = 0.0
+        for px, py, pz in h:
+            sx += px
+            sy += py
+            sz += pz
+        return (sx * k, sy * k, sz * k), math.fsum(self.r) * k * k  # x = mean(h_i), P = R / n
+
+
+class _KdeAverage(_Update):
+    """x = sum w_i h_i / sum w_i, w_i = sum_j K(h_i - h_j): the kernel matrix of the ring is kept, so a
+    new detection costs n kernels instead of n^2, in one pass that also forms the weighted mean."""
+
+    def __init__(self, n: int, cfg: TrackerConfig) -> None:
+        super().__init__(n, cfg)
+        self.c = -0.5 / (cfg.kde_bandwidth_m * cfg.kde_bandwidth_m)
+        self.K = [[0.0] * n for _ in range(n)]  # K[i][j], i != j; a slot's row is zero until first used
+        self.w: list[float] = []
+
+    def _add(self, z: Vec3, r_m2: float) -> tuple[float, float, float, float, float]:
+        """Store z (replacing the oldest when full); returns sum w h (3), sum w, sum w^2 after it."""
+        h, w, K, c = self.h, self.w, self.K, self.c
+        if len(h) < self.n:
+            i = len(h)
+            h.append(z)
+            self.r.append(r_m2)
+            w.append(1.0)
+        else:
+            i = self.head
+            self.head = (i + 1) % self.n
+            h[i] = z
+            self.r[i] = r_m2
+        Ki = K[i]
+        zx, zy, zz = z
+        wi = 1.0
+        sx = sy = sz = sw = sw2 = 0.0
+        for j in range(len(h)):
+            if j == i:
+                continue
+            px, py, pz = h[j]
+            dx, dy, dz = px - zx, py - zy, pz - zz
+            k = math.exp(c * (dx * dx + dy * dy + dz * dz))
+            wj = w[j] + k - Ki[j]  # the replaced entry's kernel out, the new one's in
+            w[j] = wj
+            Ki[j] = k
+            K[j][i] = k
+            wi += k
+            sx += wj * px
+            sy += wj * py
+            sz += wj * pz
+            sw += wj
+            sw2 += wj * wj
+        w[i] = wi
+        return sx + wi * zx, sy + wi * zy, sz + wi * zz, sw + wi, sw2 + wi * wi
+
+    def seed(self, points: list[Vec3], r_m2: float) -> None:
+        for z in points:
+            self._add(z, r_m2)
+
+    def update(self, x: Vec3, var: float, z: Vec3, r_m2: float, dt_s: float) -> tuple[Vec3, float]:
+        sx, sy, sz, sw, sw2 = self._add(z, r_m2)
+        # P = R sum w^2 / (sum w)^2: the variance of a weighted mean of equal-variance points
+        r_mean = sum(self.r) / len(self.r)
+        return (sx / sw, sy / sw, sz / sw), r_mean * sw2 / (sw * sw)
+
+
+class _Kalman(_Update):
+    """filterpy's KalmanFilter with F = H = I, in scalar form: predict p = p + q dt; update
+    k = p / (p + r), x += k (z - x), Joseph form p = (1 - k)^2 p + k^2 r."""
+
+    def update(self, x: Vec3, var: float, z: Vec3, r_m2: float, dt_s: float) -> tuple[Vec3, float]:
+        p = var + self.cfg.kf_process_noise_m2ps * max(dt_s, 0.0)
+        k = p / (p + r_m2)
+        x_new = (x[0] + k * (z[0] - x[0]), x[1] + k * (z[1] - x[1]), x[2] + k * (z[2] - x[2]))
+        return x_new, (1.0 - k) * (1.0 - k) * p + k * k * r_m2
+
+
+UPDATE_METHODS: dict[str, type[_Update]] = {
+    "replace": _Replace,
+    "average": _Average,
+    "kde_average": _KdeAverage,
+    "kalman": _Kalman,
+}
 
 
 class _Track:
-    """One target's state in the tracker's world frame (mutable, private)."""
+    """One target (mutable, private): its estimate in the tracker's world frame and bookkeeping."""
 
-    def __init__(self, track_id: int, t_s: float, p_world_m: FloatArray, P_m2: FloatArray) -> None:
+    __slots__ = (
+        "born_t_s", "confirmed_t_s", "hits", "last_hit_t_s", "last_in_fov_t_s", "last_update_t_s", "p",
+        "track_id", "updater", "var",
+    )  # fmt: skip
+
+    def __init__(self, track_id: int, t_s: float, p_world_m: Vec3, var_m2: float, updater: _Update) -> None:
         self.track_id = track_id
         self.born_t_s = t_s
-        self.p_world_m = p_world_m
-        self.P_m2 = P_m2
-        self.hist_p: deque[FloatArray] = deque()
-        self.hist_R_m2: deque[float] = deque()  # per-detection isotropic variance sigma(d)^2
+        self.p = p_world_m
+        self.var = var_m2  # P = var I
+        self.updater = updater
         self.hits = 0
         self.last_hit_t_s = t_s
         self.last_update_t_s = t_s
         self.last_in_fov_t_s = t_s
         self.confirmed_t_s: float | None = None
-        self.kf: KalmanFilter | None = None
 
 
-# (track, z world m, R variance m^2, dt since the last update s, config) -> None; mutates the track
-UpdateFn = Callable[[_Track, FloatArray, float, float, TrackerConfig], None]
+# --- initialisation candidates ------------------------------------------------------------------------
 
 
-def _update_replace(tr: _Track, z: FloatArray, r_m2: float, dt_s: float, cfg: TrackerConfig) -> None:
-    tr.p_world_m = z.copy()  # x = z
-    tr.P_m2 = r_m2 * np.eye(3)
+class _Candidates:
+    """Unassigned detections (world frame, compact rows [0, count)) with each one's KDE density,
+    density_i = sum_j K(x_i - x_j), kept up to date as points come and go: adding c points and
+    dropping r costs O((c + r) M), so the densest point is one argmax and the O(M^2) pass (milliseconds
+    for 512 points) is never made."""
 
+    def __init__(self, capacity: int, bandwidth_m: float) -> None:
+        self.capacity = capacity
+        rows = 2 * capacity  # a fold appends up to `capacity` new rows before the old ones go
+        self.p = np.zeros((rows, 3))  # relative to `origin`: keeps |a|^2 + |b|^2 - 2ab exact
+        self.sq = np.zeros(rows)  # |p|^2
+        self.t = np.zeros(rows)
+        self.density = np.zeros(rows)
+        self.count = 0
+        self.origin: FloatArray | None = None
+        self._c = -0.5 / (bandwidth_m * bandwidth_m)
 
-def _update_average(tr: _Track, z: FloatArray, r_m2: float, dt_s: float, cfg: TrackerConfig) -> None:
-    h = np.asarray(tr.hist_p)
-    tr.p_world_m = h.mean(axis=0)  # x = mean(h_i)
-    tr.P_m2 = float(np.mean(tr.hist_R_m2)) / len(h) * np.eye(3)  # P = R / n
+    def clear(self) -> None:
+        self.count = 0
+        self.origin = None
 
+    def live(self) -> NDArray[np.int64]:
+        return np.arange(self.count)
 
-def _update_kde_average(tr: _Track, z: FloatArray, r_m2: float, dt_s: float, cfg: TrackerConfig) -> None:
-    h = np.asarray(tr.hist_p)
-    w = kde_density(h, cfg.kde_bandwidth_m)
-    tr.p_world_m = w @ h / w.sum()  # x = sum w_i h_i / sum w_i
-    # P = R sum w^2 / (sum w)^2: the variance of a weighted mean of equal-variance points
-    tr.P_m2 = float(np.mean(tr.hist_R_m2)) * float(w @ w) / float(w.sum()) ** 2 * np.eye(3)
+    def world(self, idx: Any) -> FloatArray:
+        assert self.origin is not None
+        return self.p[idx] + self.origin
 
+    def fold(self, p_world: FloatArray, t_s: FloatArray, before_t_s: float) -> int:
+        """Drop the points seen before `before_t_s` and add the new ones (those not too old); returns
+        how many of the oldest were dropped beyond that to make room."""
+        n, cap = self.count, self.capacity
+        fresh = t_s >= before_t_s
+        p_world, t_s = p_world[fresh][-cap:], t_s[fresh][-cap:]
+        gone = self.t[:n] < before_t_s
+        dropped = max(0, n - int(gone.sum()) + len(p_world) - cap)
+        if dropped:  # the oldest of the kept ones make room
+            kept = np.flatnonzero(~gone)
+            gone[kept[np.argsort(self.t[kept], kind="stable")[:dropped]]] = True
+        if self.origin is None and len(p_world):
+            self.origin = p_world[0].copy()
+        self._apply(p_world, t_s, np.flatnonzero(gone))
+        return dropped
 
-def _update_kalman(tr: _Track, z: FloatArray, r_m2: float, dt_s: float, cfg: TrackerConfig) -> None:
-    kf = tr.kf
-    if kf is None:  # every track is born with one in this mode; a bare track gets one here
-        kf = tr.kf = _new_kf(tr.p_world_m, tr.P_m2)
-    kf.predict(Q=cfg.kf_process_noise_m2ps * max(dt_s, 0.0) * np.eye(3))  # x = F x, P = F P F^T + Q
-    kf.update(z.reshape(3, 1), R=r_m2 * np.eye(3))  # y = z - H x, K = P H^T S^-1, x += K y
-    tr.p_world_m = np.asarray(kf.x, dtype=np.float64).reshape(3).copy()
-    tr.P_m2 = np.asarray(kf.P, dtype=np.float64).copy()
+    def remove(self, idx: NDArray[np.int64]) -> None:
+        self._apply(np.zeros((0, 3)), np.zeros(0), idx)
 
+    def _apply(self, p_world: FloatArray, t_s: FloatArray, gone: NDArray[np.int64]) -> None:
+        c, r = len(p_world), len(gone)
+        if c == 0 and r == 0:
+            return
+        n = self.count
+        m = n + c
+        if c:
+            assert self.origin is not None
+            q = p_world - self.origin
+            self.p[n:m], self.sq[n:m], self.t[n:m] = q, (q * q).sum(axis=1), t_s
+        # One kernel block for both: rows = the new points, then the gone ones; columns = every row.
+        b = np.concatenate((self.p[n:m], self.p[gone]))
+        sq_b = np.concatenate((self.sq[n:m], self.sq[gone]))
+        d2 = sq_b[:, None] + self.sq[:m] - 2.0 * (b @ self.p[:m].T)
+        k = np.exp(np.maximum(d2, 0.0) * self._c)
+        sign = np.ones(c + r)
+        sign[c:] = -1.0
+        self.density[:m] += sign @ k
+        stays = np.ones(m)
+        stays[gone] = 0.0
+        self.density[n:m] = k[:c] @ stays  # the new ones: against every point that stays, themselves included
+        if r:
+            keep = stays.astype(bool)
+            m2 = m - r
+            self.p[:m2], self.sq[:m2], self.t[:m2] = self.p[:m][keep], self.sq[:m][keep], self.t[:m][keep]
+            self.density[:m2] = self.density[:m][keep]
+            m = m2
+        self.count = m
 
-def _new_kf(p_world_m: FloatArray, P_m2: FloatArray) -> KalmanFilter:
-    kf = KalmanFilter(dim_x=3, dim_z=3)
-    kf.x = p_world_m.reshape(3, 1).copy()
-    kf.P = P_m2.copy()
-    kf.F = np.eye(3)  # the target is static in the world frame
-    kf.H = np.eye(3)
-    return kf
+    def densest(self) -> int:
+        return int(np.argmax(self.density[: self.count]))
 
-
-UPDATE_METHODS: dict[str, UpdateFn] = {
-    "replace": _update_replace,
-    "average": _update_average,
-    "kde_average": _update_kde_average,
-    "kalman": _update_kalman,
-}
+    def within(self, i: int, radius_m: float) -> NDArray[np.int64]:
+        """Rows within radius_m of row i (i itself included)."""
+        d = self.p[: self.count] - self.p[i]
+        return np.flatnonzero((d * d).sum(axis=1) <= radius_m * radius_m)
 
 
 # --- the tracker ------------------------------------------------------------------------------------
@@ -495,20 +715,29 @@ class TargetTracker:
         cfg = config or TrackerConfig()
         cfg.validate()
         self.cfg = cfg
-        self._update = UPDATE_METHODS[cfg.update]
         self._poses = _PoseHistory(cfg.pose_history_s, cfg.odometry_timeout_s)
         self._dead_reckoned = cfg.prediction == "rigid_body"
         self._last_odom: Odometry | None = None
         self._tracks: dict[int, _Track] = {}
         self._next_id = 1
+        self._next_expiry_t_s = math.inf  # earliest confirm timeout among the tracks
         self._operator_id: int | None = None
-        self._lock_p_world: FloatArray | None = None  # where a dropped chosen track was (re-acquire)
+        self._lock_p_world: Vec3 | None = None  # where a dropped chosen track was (re-acquire)
         self._auto_id: int | None = None  # nearest_aim's sticky choice
+        self._sel: _Track | None = None  # the followed track, decided when tracks or choices change
         self._ever_found = False
-        self._cand_t: deque[float] = deque()
-        self._cand_p: deque[FloatArray] = deque()
+        self._cand = _Candidates(MAX_CANDIDATES, cfg.kde_bandwidth_m)
         self._cand_since_t_s: float | None = None
-        self._T_cam_body: FloatArray | None = None
+        self._pending_t: list[float] = []  # unassigned detections not yet folded into the candidates
+        self._pending_p: list[Vec3] = []
+        self._newest_cand_t_s = -math.inf
+        self._last_fold_t_s = -math.inf
+        self._T_key: bytes | None = None  # the last T_body_cam accepted, as bytes (checked once)
+        self._bc: tuple[float, ...] | None = None  # T_body_cam as 12 floats: R row-major, then t
+        self._cam: tuple[float, ...] | None = None  # T_cam_body, the same way
+        aim = cfg.aim_cam
+        aim_norm = max(math.sqrt(aim[0] ** 2 + aim[1] ** 2 + aim[2] ** 2), 1e-9)
+        self._aim = (aim[0] / aim_norm, aim[1] / aim_norm, aim[2] / aim_norm)
         self._tan_half_h = math.tan(math.radians(cfg.fov_h_deg) / 2.0)
         self._tan_half_v = math.tan(math.radians(cfg.fov_v_deg) / 2.0)
         self._t_s = -math.inf
@@ -537,25 +766,28 @@ class TargetTracker:
     def on_odometry(self, odom: Odometry) -> bool:
         """Add one odometry sample; False (counted) when it is implausible or out of order."""
         try:
-            big = MAX_ODOMETRY_ABS
-            ok = (
-                _finite((odom.t_s,), 1)
-                and _finite(odom.p_ned_m, 3, big)
-                and _finite(odom.v_ned_mps, 3, big)
-                and _finite(odom.q_wxyz, 4, big)
-                and _finite(odom.w_frd_radps, 3, big)
-                and math.fsum(c * c for c in odom.q_wxyz) > 1e-6
-            )
+            t = float(odom.t_s)
+            p = _floats(odom.p_ned_m, 3)
+            v = _floats(odom.v_ned_mps, 3)
+            q = _floats(odom.q_wxyz, 4)
+            w = _floats(odom.w_frd_radps, 3)
+            # a sum of magnitudes is finite and bounded only if every term is (NaN fails `<=` too)
+            mag = sum(map(abs, p)) + sum(map(abs, v)) + sum(map(abs, q)) + sum(map(abs, w))
+            ok = math.isfinite(t) and mag <= MAX_ODOMETRY_ABS
+            qn2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
+            ok = ok and qn2 > 1e-6
         except (TypeError, ValueError):  # a field that is no sequence of numbers: same as non-finite
             ok = False
         last = self._last_odom
-        if not ok or (last is not None and odom.t_s <= last.t_s):
+        if not ok or (last is not None and t <= last.t_s):
             self._n["odometry_rejected"] += 1
             return False
         self._n["odometry_samples"] += 1
-        self._t_s = max(self._t_s, odom.t_s)
-        q = q_normalized(odom.q_wxyz)
-        if last is not None and odom.t_s - last.t_s > self.cfg.odometry_timeout_s:
+        if t > self._t_s:
+            self._t_s = t
+        qn = 1.0 / math.sqrt(qn2)
+        q = (q[0] * qn, q[1] * qn, q[2] * qn, q[3] * qn)
+        if last is not None and t - last.t_s > self.cfg.odometry_timeout_s:
             # A gap: the last pose cannot be trusted to join the next (and dead reckoning restarts).
             self._drop_all(ResetReason.ODOMETRY_STALE)
             self._poses.clear()
@@ -563,29 +795,26 @@ class TargetTracker:
             # The EKF moved its frame; world-fixed points and the pose history moved with it.
             self._drop_all(ResetReason.ODOMETRY_RESET)
             self._poses.clear()
-        self._last_odom = odom
         prev = self._poses.last
+        self._last_odom = odom
         if not self._dead_reckoned:
-            self._poses.push(_Pose(odom.t_s, odom.p_ned_m, q, odom.v_ned_mps, odom.w_frd_radps))
+            self._poses.push(_Pose(t, p, q, v, w))  # type: ignore[arg-type]
             return True
-        v_body = q_rotate(q_conj(q), odom.v_ned_mps)
-        if prev is None:
+        v_body = q_rotate(q_conj(q), v)  # type: ignore[arg-type]
+        if prev is None or last is None:
             # The dead-reckoned frame starts at the reported pose, so both modes agree at start.
-            v_w = q_rotate(q, v_body)
-            self._poses.push(_Pose(odom.t_s, odom.p_ned_m, q, v_w, odom.w_frd_radps))
+            self._poses.push(_Pose(t, p, q, q_rotate(q, v_body), w))  # type: ignore[arg-type]
             return True
-        assert last is not None  # prev exists only after an accepted sample
-        dt = odom.t_s - prev.t_s
+        dt = t - prev.t_s
         # Trapezoid in the body: w_avg, v_avg; R' = R exp(w_avg dt), p' = p + R(mid) v_avg dt.
         v_body_prev = q_rotate(q_conj(q_normalized(last.q_wxyz)), last.v_ned_mps)
-        w_avg = tuple(0.5 * (a + b) for a, b in zip(prev.w_frd_radps, odom.w_frd_radps, strict=True))
+        w_avg = tuple(0.5 * (a + b) for a, b in zip(prev.w_frd_radps, w, strict=True))
         v_avg = tuple(0.5 * (a + b) for a, b in zip(v_body_prev, v_body, strict=True))
         q_mid = q_mul(prev.q_world_body, q_from_rotvec(*(0.5 * dt * c for c in w_avg)))
         q_new = q_normalized(q_mul(prev.q_world_body, q_from_rotvec(*(dt * c for c in w_avg))))
         dp = q_rotate(q_mid, v_avg)  # type: ignore[arg-type]
-        p_new = tuple(p + dt * d for p, d in zip(prev.p_world_m, dp, strict=True))
-        v_w = q_rotate(q_new, v_body)
-        self._poses.push(_Pose(odom.t_s, p_new, q_new, v_w, odom.w_frd_radps))  # type: ignore[arg-type]
+        p_new = tuple(a + dt * b for a, b in zip(prev.p_world_m, dp, strict=True))
+        self._poses.push(_Pose(t, p_new, q_new, q_rotate(q_new, v_body), w))  # type: ignore[arg-type]
         return True
 
     def on_detections(self, dets: Detections3D, T_body_cam: ArrayLike) -> int:
@@ -599,40 +828,63 @@ class TargetTracker:
         except (TypeError, ValueError):
             n["rejected_frames"] += 1
             return 0
-        if not _rigid(T) or not math.isfinite(t_c):
+        if not math.isfinite(t_c) or not self._accept_T(T):
             n["rejected_frames"] += 1
             return 0
-        self._T_cam_body = _inv_rigid(T)
         p_cam = self._usable_points(points)
-        if len(p_cam) == 0:
-            self._housekeep(t_c)
-            return 0
         pose = self._poses.at(t_c)
-        if pose is None:
+        confirmed = 0
+        if p_cam and pose is None:
             n["no_pose_points"] += len(p_cam)
-            return 0
-        self._t_s = max(self._t_s, t_c)
-        R_wb = rot_from_quat(pose.q_world_body)
-        p_w = (p_cam @ T[:3, :3].T + T[:3, 3]) @ R_wb.T + np.asarray(pose.p_world_m)
-        range_m = np.linalg.norm(p_cam, axis=1)
-        confirmed_before = n["confirming_points"]
-        in_gate = self._associate(t_c, pose, R_wb, T, p_w, range_m)
-        self._add_candidates(t_c, p_w[~in_gate])
-        self._initialise(t_c, pose, R_wb, T)
-        self._housekeep(t_c, pose)
-        return n["confirming_points"] - confirmed_before
+        elif p_cam:
+            assert pose is not None
+            if t_c > self._t_s:
+                self._t_s = t_c
+            r, o = self._cam_in_world(pose)
+            p_w = [
+                (
+                    r[0] * x + r[1] * y + r[2] * z + o[0],
+                    r[3] * x + r[4] * y + r[5] * z + o[1],
+                    r[6] * x + r[7] * y + r[8] * z + o[2],
+                )
+                for x, y, z in p_cam
+            ]
+            range_m = [math.sqrt(x * x + y * y + z * z) for x, y, z in p_cam]
+            confirmed_before = n["confirming_points"]
+            in_gate = self._associate(t_c, o, p_w, range_m)
+            self._add_candidates(t_c, [p for p, g in zip(p_w, in_gate, strict=True) if not g])
+            self._initialise(t_c, o)
+            confirmed = n["confirming_points"] - confirmed_before
+        self._expire(t_c)
+        if pose is None:
+            pose = self._poses.at(self._t_s)
+        if pose is not None:
+            self._check_fov(t_c, pose)
+        self._reselect()
+        return confirmed
 
     def predict(self, t_s: float) -> TrackEstimate:
         """The selected target at `t_s` (odometry rate); checks the timeouts first."""
         if not math.isfinite(t_s):
             return self._invalid(t_s)
-        self._t_s = max(self._t_s, t_s)
+        if t_s > self._t_s:
+            self._t_s = t_s
         pose = self._poses.at(t_s)
-        self._housekeep(t_s, pose)
-        tr = self._selected()
+        self._expire(t_s)
+        tr = self._sel
         if tr is None or pose is None:
             return self._invalid(t_s)
-        return self._estimate(tr, t_s, pose)
+        est = self._estimate(tr, t_s, pose)
+        # The followed track's view check comes free with its estimate, so it runs at this rate;
+        # the others' at the camera rate (on_detections).
+        if est.in_fov:
+            if t_s > tr.last_in_fov_t_s:
+                tr.last_in_fov_t_s = t_s
+        elif self._cam is not None and t_s - tr.last_in_fov_t_s > self.cfg.fov_timeout_s:
+            self._drop(tr.track_id, ResetReason.LEFT_FOV)
+            self._reselect()
+            return self.predict(t_s)
+        return est
 
     # --- operator ----------------------------------------------------------------------------------
 
@@ -643,10 +895,12 @@ class TargetTracker:
         if track_id is None:
             self._operator_id = None
             self._lock_p_world = None
+            self._reselect()
             return True
         if track_id not in self._tracks:
             return False
         self._operator_id = track_id
+        self._reselect()
         return True
 
     def reset(self) -> None:
@@ -665,7 +919,7 @@ class TargetTracker:
         return tuple(self._estimate(tr, t, pose) for _, tr in sorted(self._tracks.items()))
 
     def status(self) -> TrackerStatus:
-        sel = self._selected()
+        sel = self._sel
         return TrackerStatus(
             t_s=self._t_s,
             state=self._state(sel),
@@ -673,7 +927,7 @@ class TargetTracker:
             operator_selected=self._operator_id is not None and self._operator_id in self._tracks,
             tracks=len(self._tracks),
             confirmed_tracks=sum(1 for tr in self._tracks.values() if tr.confirmed_t_s is not None),
-            candidates=len(self._cand_p),
+            candidates=self._cand.count + len(self._pending_p),
             resets=tuple(sorted(self._resets.items())),
             last_reset_reason=self._last_reset_reason,
             **self._n,
@@ -681,151 +935,195 @@ class TargetTracker:
 
     # --- internals: detections ---------------------------------------------------------------------
 
-    def _usable_points(self, points: tuple[Any, ...]) -> FloatArray:
+    def _accept_T(self, T: FloatArray) -> bool:
+        """A rigid T_body_cam, checked once per distinct value (the arm angle changes it rarely)."""
+        if T.shape != (4, 4):
+            return False
+        key = T.tobytes()
+        if key == self._T_key:
+            return True
+        if not _rigid(T):
+            return False
+        self._T_key = key
+        R, tv = T[:3, :3], T[:3, 3]
+        self._bc = (*R.reshape(-1).tolist(), *tv.tolist())
+        self._cam = (*R.T.reshape(-1).tolist(), *(-R.T @ tv).tolist())  # T_cam_body = [R^T, -R^T t]
+        return True
+
+    def _cam_in_world(self, pose: _Pose) -> tuple[tuple[float, ...], Vec3]:
+        """R_world_cam (row-major) and the camera centre t_wc at `pose`: p_world = R_wc p_cam + t_wc."""
+        a0, a1, a2, a3, a4, a5, a6, a7, a8 = rot9(pose.q_world_body)
+        b = self._bc
+        assert b is not None
+        b0, b1, b2, b3, b4, b5, b6, b7, b8, tx, ty, tz = b
+        o = pose.p_world_m
+        r = (
+            a0 * b0 + a1 * b3 + a2 * b6, a0 * b1 + a1 * b4 + a2 * b7, a0 * b2 + a1 * b5 + a2 * b8,
+            a3 * b0 + a4 * b3 + a5 * b6, a3 * b1 + a4 * b4 + a5 * b7, a3 * b2 + a4 * b5 + a5 * b8,
+            a6 * b0 + a7 * b3 + a8 * b6, a6 * b1 + a7 * b4 + a8 * b7, a6 * b2 + a7 * b5 + a8 * b8,
+        )  # fmt: skip
+        t_wc = (
+            a0 * tx + a1 * ty + a2 * tz + o[0],
+            a3 * tx + a4 * ty + a5 * tz + o[1],
+            a6 * tx + a7 * ty + a8 * tz + o[2],
+        )
+        return r, t_wc
+
+    def _usable_points(self, points: tuple[Any, ...]) -> list[Vec3]:
         n = self._n
         n["points"] += len(points)
         out: list[Vec3] = []
         for tp in points:  # a handful per frame
             try:
-                p = tuple(float(c) for c in tp.p_cam_m)
+                x, y, z = _floats(tp.p_cam_m, 3)
                 valid = bool(tp.valid)
             except (TypeError, ValueError, AttributeError):
                 n["nonfinite_points"] += 1
                 continue
-            if not _finite(p, 3):
+            r2 = x * x + y * y + z * z
+            if not math.isfinite(r2):  # NaN or inf in some coordinate (or an overflow: garbage too)
                 n["nonfinite_points" if valid else "invalid_points"] += 1
-                continue
-            if not valid or p[2] <= 0.0 or math.hypot(*p) > MAX_POINT_RANGE_M:  # no depth, behind, garbage
+            elif (
+                not valid or z <= 0.0 or r2 > MAX_POINT_RANGE_M * MAX_POINT_RANGE_M
+            ):  # no depth, behind, garbage
                 n["invalid_points"] += 1
-                continue
-            out.append(p)  # type: ignore[arg-type]
-        return np.asarray(out, dtype=np.float64).reshape(-1, 3)
+            else:
+                out.append((x, y, z))
+        return out
 
-    def _track_in_cam(self, tr: _Track, pose: _Pose, R_wb: FloatArray, T_body_cam: FloatArray) -> FloatArray:
-        p_body = R_wb.T @ (tr.p_world_m - np.asarray(pose.p_world_m))
-        return T_body_cam[:3, :3].T @ (p_body - T_body_cam[:3, 3])
-
-    def _sigma_m(self, range_m: float | FloatArray) -> Any:
+    def _sigma_m(self, range_m: float) -> float:
         return self.cfg.meas_sigma_m + self.cfg.meas_sigma_per_m * range_m  # sigma(d) = s0 + k d
 
-    def _associate(
-        self, t_c: float, pose: _Pose, R_wb: FloatArray, T: FloatArray, p_w: FloatArray, range_m: FloatArray
-    ) -> NDArray[np.bool_]:
-        """Gate every detection against every track, give each track its closest; True = in some gate."""
+    def _gate_radius_m(self, tr: _Track, t_c: float, cam_world: Vec3) -> float:
+        """The track's gate as a radius: every gate is one, since P is a multiple of I."""
         cfg = self.cfg
-        in_gate = np.zeros(len(p_w), dtype=bool)
-        ids = sorted(self._tracks)
-        if not ids:
+        if cfg.gate == "fixed":
+            return cfg.gate_radius_m
+        d_track_m = math.dist(tr.p, cam_world)  # camera-to-estimate range
+        if cfg.gate == "proportional":
+            return max(cfg.gate_radius_m, cfg.gate_per_m * d_track_m)
+        # Mahalanobis: e^T S^-1 e <= n^2 with S = (var + q dt + sigma(d)^2) I
+        s = (
+            tr.var
+            + cfg.kf_process_noise_m2ps * max(t_c - tr.last_update_t_s, 0.0)
+            + self._sigma_m(d_track_m) ** 2
+        )
+        return cfg.mahalanobis_sigma * math.sqrt(s)
+
+    def _associate(self, t_c: float, cam_world: Vec3, p_w: list[Vec3], range_m: list[float]) -> list[bool]:
+        """Gate every detection against every track, give each track its closest; True = in some gate."""
+        in_gate = [False] * len(p_w)
+        if not self._tracks:
             return in_gate
-        g = np.full((len(ids), len(p_w)), np.inf)
-        for k, tid in enumerate(ids):
-            tr = self._tracks[tid]
-            e = p_w - tr.p_world_m
-            d_track_m = float(np.linalg.norm(self._track_in_cam(tr, pose, R_wb, T)))
-            if cfg.gate == "fixed":
-                g[k] = np.linalg.norm(e, axis=1) / cfg.gate_radius_m
-            elif cfg.gate == "proportional":
-                g[k] = np.linalg.norm(e, axis=1) / max(cfg.gate_radius_m, cfg.gate_per_m * d_track_m)
-            else:
-                S = self._P_at(tr, t_c) + self._sigma_m(d_track_m) ** 2 * np.eye(3)  # S = P + R
-                m2 = np.einsum("ij,jk,ik->i", e, np.linalg.inv(S), e)  # e^T S^-1 e
-                g[k] = np.sqrt(np.maximum(m2, 0.0)) / cfg.mahalanobis_sigma
-        passed = g <= 1.0
-        in_gate = np.asarray(passed.any(axis=0), dtype=bool)
+        cands: list[tuple[float, int, _Track]] = []  # (normalised distance g <= 1, detection, track)
+        for tr in self._tracks.values():
+            rad = self._gate_radius_m(tr, t_c, cam_world)
+            rad2 = rad * rad
+            tx, ty, tz = tr.p
+            for j, (x, y, z) in enumerate(p_w):
+                dx = x - tx
+                if dx > rad or dx < -rad:  # most pairs end here
+                    continue
+                dy, dz = y - ty, z - tz
+                e2 = dx * dx + dy * dy + dz * dz
+                if e2 <= rad2:
+                    cands.append((math.sqrt(e2) / rad, j, tr))
+                    in_gate[j] = True
         # Greedy global nearest: the smallest normalised distance first, one detection per track.
+        cands.sort(key=lambda c: (c[0], c[1], c[2].track_id))
         taken_track: set[int] = set()
         taken_det: set[int] = set()
-        order = np.argsort(g, axis=None)
-        for flat in order:
-            k, j = divmod(int(flat), len(p_w))
-            if not passed[k, j]:
-                break
-            if k in taken_track or j in taken_det:
+        for _, j, tr in cands:
+            if tr.track_id in taken_track or j in taken_det:
                 continue
-            taken_track.add(k)
+            taken_track.add(tr.track_id)
             taken_det.add(j)
-            self._confirm(self._tracks[ids[k]], t_c, p_w[j], float(self._sigma_m(range_m[j])) ** 2)
+            self._confirm(tr, t_c, p_w[j], self._sigma_m(range_m[j]) ** 2)
         self._n["confirming_points"] += len(taken_det)
-        self._n["extra_points"] += int(in_gate.sum()) - len(taken_det)
+        self._n["extra_points"] += sum(in_gate) - len(taken_det)
+        if taken_det:
+            self._next_expiry_t_s = min(
+                (tr.last_hit_t_s + self.cfg.confirm_timeout_s for tr in self._tracks.values()),
+                default=math.inf,
+            )
         return in_gate
 
-    def _confirm(self, tr: _Track, t_c: float, z: FloatArray, r_m2: float) -> None:
+    def _confirm(self, tr: _Track, t_c: float, z: Vec3, r_m2: float) -> None:
         cfg = self.cfg
-        tr.hist_p.append(z.copy())
-        tr.hist_R_m2.append(r_m2)
-        while len(tr.hist_p) > cfg.history_n:
-            tr.hist_p.popleft()
-            tr.hist_R_m2.popleft()
-        self._update(tr, z, r_m2, t_c - tr.last_update_t_s, cfg)
-        tr.last_update_t_s = max(tr.last_update_t_s, t_c)
-        tr.last_hit_t_s = max(tr.last_hit_t_s, t_c)
+        tr.p, tr.var = tr.updater.update(tr.p, tr.var, z, r_m2, t_c - tr.last_update_t_s)
+        if t_c > tr.last_update_t_s:
+            tr.last_update_t_s = t_c
+        if t_c > tr.last_hit_t_s:
+            tr.last_hit_t_s = t_c
         tr.hits += 1
         if tr.confirmed_t_s is None and tr.hits >= cfg.new_track_min_hits:
             tr.confirmed_t_s = t_c
             self._ever_found = True
 
-    def _add_candidates(self, t_c: float, p_w: FloatArray) -> None:
-        cfg = self.cfg
-        for p in p_w:
-            self._cand_t.append(t_c)
-            self._cand_p.append(p)
-        self._n["candidate_points"] += len(p_w)
-        if len(p_w) and self._cand_since_t_s is None:
-            self._cand_since_t_s = t_c
-        newest = max(self._cand_t, default=t_c)
-        # Late frames can arrive out of order: prune by capture time against the newest.
-        keep = [i for i, t in enumerate(self._cand_t) if t >= newest - cfg.init_window_s]
-        if len(keep) != len(self._cand_t):
-            self._cand_t = deque(self._cand_t[i] for i in keep)
-            self._cand_p = deque(self._cand_p[i] for i in keep)
-        while len(self._cand_p) > MAX_CANDIDATES:
-            self._cand_t.popleft()
-            self._cand_p.popleft()
-            self._n["dropped_candidates"] += 1
+    def _add_candidates(self, t_c: float, p_w: list[Vec3]) -> None:
+        if p_w:
+            self._n["candidate_points"] += len(p_w)
+            if self._cand_since_t_s is None:
+                self._cand_since_t_s = t_c
+            self._pending_t.extend([t_c] * len(p_w))
+            self._pending_p.extend(p_w)
+        if t_c > self._newest_cand_t_s:
+            self._newest_cand_t_s = t_c
 
-    def _initialise(self, t_c: float, pose: _Pose, R_wb: FloatArray, T: FloatArray) -> None:
+    def _initialise(self, t_c: float, cam_world: Vec3) -> None:
         """KDE over the candidate window: each dense enough cluster starts a tentative track."""
         cfg = self.cfg
+        if not t_c - self._last_fold_t_s >= INITIALISE_PERIOD_S and len(self._pending_p) < MAX_PENDING:
+            return
+        self._last_fold_t_s = t_c
+        cand = self._cand
+        if self._pending_p:
+            p, t = np.array(self._pending_p), np.array(self._pending_t)
+            self._pending_p.clear()
+            self._pending_t.clear()
+        else:
+            p, t = np.zeros((0, 3)), np.zeros(0)
+        # Late frames can arrive out of order: the window is by capture time against the newest.
+        self._n["dropped_candidates"] += cand.fold(p, t, self._newest_cand_t_s - cfg.init_window_s)
         since = self._cand_since_t_s
         if since is None or t_c - since < cfg.init_window_s:
             return  # the window is not full yet: a lone early cluster might be an outlier pair
         h = cfg.kde_bandwidth_m
-        while len(self._tracks) < cfg.max_tracks and len(self._cand_p) >= cfg.init_min_points:
-            x = np.asarray(self._cand_p)
-            mode = kde_mode(x, h)
-            near = np.linalg.norm(x - mode, axis=1) <= CLUSTER_RADIUS_BANDWIDTHS * h
-            if int(near.sum()) < cfg.init_min_points:
+        r_cluster = CLUSTER_RADIUS_BANDWIDTHS * h
+        spawned = 0
+        while (
+            len(self._tracks) < cfg.max_tracks
+            and cand.count >= cfg.init_min_points
+            and spawned < MAX_SPAWNS_PER_FOLD
+        ):
+            best = cand.densest()
+            if len(cand.within(best, r_cluster)) < cfg.init_min_points:
                 return  # the densest cluster is too thin; so is every other
-            t_arr = np.asarray(self._cand_t)
-            self._cand_t = deque(t_arr[~near].tolist())
-            self._cand_p = deque(x[~near])
-            if any(
-                np.linalg.norm(tr.p_world_m - mode) <= CLUSTER_RADIUS_BANDWIDTHS * h
-                for tr in self._tracks.values()
-            ):
+            # Mean shift over the neighbourhood only: beyond 4 bandwidths a kernel weighs < 4e-4.
+            mode = _mean_shift(cand.world(cand.within(best, 4.0 * h)), cand.world(best), h)
+            live = cand.live()
+            d = cand.world(live) - mode
+            near = live[(d * d).sum(axis=1) <= r_cluster * r_cluster]
+            if len(near) < cfg.init_min_points:
+                return
+            cluster, cluster_t = cand.world(near), cand.t[near].copy()
+            cand.remove(near)
+            m = (float(mode[0]), float(mode[1]), float(mode[2]))
+            if any(math.dist(tr.p, m) <= r_cluster for tr in self._tracks.values()):
                 continue  # an existing track's own overflow, not a new target
-            self._spawn(t_c, mode, x[near], t_arr[near], pose, R_wb, T)
+            self._spawn(t_c, m, cluster, cluster_t, cam_world)
+            spawned += 1
 
     def _spawn(
-        self,
-        t_c: float,
-        mode: FloatArray,
-        cluster: FloatArray,
-        cluster_t: FloatArray,
-        pose: _Pose,
-        R_wb: FloatArray,
-        T: FloatArray,
+        self, t_c: float, mode: Vec3, cluster: FloatArray, cluster_t: FloatArray, cam_world: Vec3
     ) -> None:
         cfg = self.cfg
-        tr = _Track(self._next_id, t_c, mode.copy(), np.eye(3))
-        self._next_id += 1
-        d_m = float(np.linalg.norm(self._track_in_cam(tr, pose, R_wb, T)))
-        r_m2 = float(self._sigma_m(d_m)) ** 2
+        r_m2 = self._sigma_m(math.dist(mode, cam_world)) ** 2
+        updater = UPDATE_METHODS[cfg.update](cfg.history_n, cfg)
         order = np.argsort(cluster_t, kind="stable")[-cfg.history_n :]
-        for i in order:
-            tr.hist_p.append(cluster[i].copy())
-            tr.hist_R_m2.append(r_m2)
-        tr.P_m2 = r_m2 / len(cluster) * np.eye(3)  # the mode of n points: about R / n
+        updater.seed([tuple(p) for p in cluster[order].tolist()], r_m2)  # type: ignore[misc]
+        tr = _Track(self._next_id, t_c, mode, r_m2 / len(cluster), updater)  # the mode of n points: ~R / n
+        self._next_id += 1
         tr.hits = len(cluster)
         tr.last_hit_t_s = float(cluster_t.max())
         tr.last_update_t_s = tr.last_hit_t_s
@@ -833,30 +1131,49 @@ class TargetTracker:
         if tr.hits >= cfg.new_track_min_hits:
             tr.confirmed_t_s = t_c
             self._ever_found = True
-        if cfg.update == "kalman":
-            tr.kf = _new_kf(tr.p_world_m, tr.P_m2)
         self._tracks[tr.track_id] = tr
+        self._next_expiry_t_s = min(self._next_expiry_t_s, tr.last_hit_t_s + cfg.confirm_timeout_s)
 
-    # --- internals: time, reset, outputs -----------------------------------------------------------
+    # --- internals: time, reset, selection, outputs ------------------------------------------------
 
-    def _housekeep(self, t_s: float, pose: _Pose | None = None) -> None:
+    def _expire(self, t_s: float) -> None:
+        """The odometry-rate checks, O(1) unless something is due: stale odometry, confirm timeouts."""
         cfg = self.cfg
         last = self._last_odom
-        stale = last is None or t_s - last.t_s > cfg.odometry_timeout_s
-        if stale and (self._tracks or self._cand_p):
+        if (self._tracks or self._cand.count or self._pending_p) and (
+            last is None or t_s - last.t_s > cfg.odometry_timeout_s
+        ):
             self._drop_all(ResetReason.ODOMETRY_STALE)
             return
-        for tid in list(self._tracks):
-            tr = self._tracks[tid]
-            if t_s - tr.last_hit_t_s > cfg.confirm_timeout_s:
-                self._drop(tid, ResetReason.CONFIRM_TIMEOUT)
-                continue
-            if pose is None or self._T_cam_body is None:
-                continue
-            if self._in_fov(self._p_cam(tr, pose)):
-                tr.last_in_fov_t_s = max(tr.last_in_fov_t_s, t_s)
-            elif t_s - tr.last_in_fov_t_s > cfg.fov_timeout_s:
-                self._drop(tid, ResetReason.LEFT_FOV)
+        if t_s <= self._next_expiry_t_s:
+            return
+        for tid in [tid for tid, tr in self._tracks.items() if t_s - tr.last_hit_t_s > cfg.confirm_timeout_s]:
+            self._drop(tid, ResetReason.CONFIRM_TIMEOUT)
+        self._next_expiry_t_s = min(
+            (tr.last_hit_t_s + cfg.confirm_timeout_s for tr in self._tracks.values()), default=math.inf
+        )
+        self._reselect()
+
+    def _check_fov(self, t_s: float, pose: _Pose) -> None:
+        """The field-of-view timeout, at the camera rate (every frame, with or without detections)."""
+        if self._cam is None or not self._tracks:
+            return
+        r, t_wc = self._cam_in_world(pose)
+        gone = []
+        for tid, tr in self._tracks.items():
+            dx, dy, dz = tr.p[0] - t_wc[0], tr.p[1] - t_wc[1], tr.p[2] - t_wc[2]
+            c = (  # R_wc^T (p - t_wc)
+                r[0] * dx + r[3] * dy + r[6] * dz,
+                r[1] * dx + r[4] * dy + r[7] * dz,
+                r[2] * dx + r[5] * dy + r[8] * dz,
+            )
+            if self._in_fov(c):
+                if t_s > tr.last_in_fov_t_s:
+                    tr.last_in_fov_t_s = t_s
+            elif t_s - tr.last_in_fov_t_s > self.cfg.fov_timeout_s:
+                gone.append(tid)
+        for tid in gone:
+            self._drop(tid, ResetReason.LEFT_FOV)
 
     def _drop(self, track_id: int, reason: ResetReason) -> None:
         dropped = self._tracks.pop(track_id)
@@ -866,19 +1183,30 @@ class TargetTracker:
             # The choice lived with its track; where it was is kept, so a track re-initialised on
             # the same spot is taken up again (a close-range dropout must not switch targets).
             self._operator_id = None
-            self._lock_p_world = dropped.p_world_m.copy()
+            self._lock_p_world = dropped.p
+        if self._sel is dropped:
+            self._sel = None
 
     def _drop_all(self, reason: ResetReason) -> None:
         for tid in list(self._tracks):
             self._drop(tid, reason)
-        self._cand_t.clear()
-        self._cand_p.clear()
+        self._cand.clear()
+        self._pending_t.clear()
+        self._pending_p.clear()
         self._cand_since_t_s = None
+        self._newest_cand_t_s = -math.inf
+        self._last_fold_t_s = -math.inf
+        self._next_expiry_t_s = math.inf
         # Everything is forgotten (operator reset, or the odometry's world frame went unusable):
         # a remembered spot to re-acquire means nothing any more.
         self._lock_p_world = None
+        self._reselect()
 
-    def _selected(self) -> _Track | None:
+    def _reselect(self) -> None:
+        """Decide the followed track; runs when tracks, choices or (at the camera rate) the view change."""
+        self._sel = self._choose()
+
+    def _choose(self) -> _Track | None:
         if self._operator_id is not None and self._operator_id in self._tracks:
             return self._tracks[self._operator_id]
         if self._lock_p_world is not None:
@@ -886,11 +1214,10 @@ class TargetTracker:
             near = [
                 tr
                 for tr in self._tracks.values()
-                if tr.confirmed_t_s is not None
-                and float(np.linalg.norm(tr.p_world_m - lock)) <= self.cfg.reacquire_radius_m
+                if tr.confirmed_t_s is not None and math.dist(tr.p, lock) <= self.cfg.reacquire_radius_m
             ]
             if near:
-                tr = min(near, key=lambda t: float(np.linalg.norm(t.p_world_m - lock)))
+                tr = min(near, key=lambda t: math.dist(t.p, lock))
                 self._operator_id, self._lock_p_world = tr.track_id, None
                 return tr
             return None  # keep waiting for the chosen target rather than take another
@@ -902,23 +1229,24 @@ class TargetTracker:
             if auto is not None and auto.confirmed_t_s is None:
                 auto = None
             pose = self._poses.at(self._t_s)
-            if pose is not None and self._T_cam_body is not None:
-                aim = np.asarray(self.cfg.aim_cam, dtype=np.float64)
-                aim = aim / max(float(np.linalg.norm(aim)), 1e-9)
-
-                def off_aim(tr: _Track) -> float:
-                    p = self._p_cam(tr, pose)
-                    return float(np.arccos(np.clip(p @ aim / max(float(np.linalg.norm(p)), 1e-9), -1.0, 1.0)))
-
-                near = [tr for tr in confirmed if off_aim(tr) <= self.cfg.aim_max_rad]
+            if pose is not None and self._cam is not None:
+                ax, ay, az = self._aim
+                off: dict[int, float] = {}
+                for tr in confirmed:
+                    c = self._p_cam(self._p_body(tr.p, pose))
+                    norm = max(math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), 1e-9)
+                    off[tr.track_id] = math.acos(
+                        max(-1.0, min(1.0, (c[0] * ax + c[1] * ay + c[2] * az) / norm))
+                    )
+                near = [tr for tr in confirmed if off[tr.track_id] <= self.cfg.aim_max_rad]
                 if not near:
                     self._auto_id = None
                     return None
-                best = min(near, key=lambda tr: (off_aim(tr), tr.track_id))
-                if auto is not None and off_aim(auto) > self.cfg.aim_max_rad:
+                best = min(near, key=lambda tr: (off[tr.track_id], tr.track_id))
+                if auto is not None and off.get(auto.track_id, math.inf) > self.cfg.aim_max_rad:
                     auto = None
                 # Hysteresis: the current choice keeps the target unless another is clearly nearer.
-                if auto is None or off_aim(best) < off_aim(auto) - self.cfg.aim_hysteresis_rad:
+                if auto is None or off[best.track_id] < off[auto.track_id] - self.cfg.aim_hysteresis_rad:
                     self._auto_id = best.track_id
                     return best
                 return auto
@@ -931,47 +1259,74 @@ class TargetTracker:
             return TargetState.FOUND
         return TargetState.RECENTLY_LOST if self._ever_found else TargetState.NEVER_SEEN
 
-    def _P_at(self, tr: _Track, t_s: float) -> FloatArray:
-        # Between updates the static-target covariance grows by the random walk: P + q dt I.
-        dt = max(t_s - tr.last_update_t_s, 0.0)
-        return tr.P_m2 + self.cfg.kf_process_noise_m2ps * dt * np.eye(3)
+    @staticmethod
+    def _p_body(p_w: Vec3, pose: _Pose) -> Vec3:
+        """Eq. (1): p_body = R^T (p_W - p_world_body)."""
+        r = rot9(pose.q_world_body)
+        o = pose.p_world_m
+        dx, dy, dz = p_w[0] - o[0], p_w[1] - o[1], p_w[2] - o[2]
+        return (
+            r[0] * dx + r[3] * dy + r[6] * dz,
+            r[1] * dx + r[4] * dy + r[7] * dz,
+            r[2] * dx + r[5] * dy + r[8] * dz,
+        )
 
-    def _p_cam(self, tr: _Track, pose: _Pose) -> FloatArray:
-        assert self._T_cam_body is not None
-        p_body = rot_from_quat(pose.q_world_body).T @ (tr.p_world_m - np.asarray(pose.p_world_m))  # eq. (1)
-        return self._T_cam_body[:3, :3] @ p_body + self._T_cam_body[:3, 3]
+    def _p_cam(self, b: Vec3) -> Vec3:
+        c = self._cam
+        assert c is not None
+        return (
+            c[0] * b[0] + c[1] * b[1] + c[2] * b[2] + c[9],
+            c[3] * b[0] + c[4] * b[1] + c[5] * b[2] + c[10],
+            c[6] * b[0] + c[7] * b[1] + c[8] * b[2] + c[11],
+        )
 
-    def _in_fov(self, p_cam: FloatArray) -> bool:
-        x, y, z = (float(c) for c in p_cam)
+    def _in_fov(self, p_cam: Vec3) -> bool:
+        x, y, z = p_cam
         return z > 0.0 and abs(x) <= self._tan_half_h * z and abs(y) <= self._tan_half_v * z
 
     def _estimate(self, tr: _Track, t_s: float, pose: _Pose) -> TrackEstimate:
-        R_wb = rot_from_quat(pose.q_world_body)
-        p_body = R_wb.T @ (tr.p_world_m - np.asarray(pose.p_world_m))  # eq. (1)
-        v_body = R_wb.T @ np.asarray(pose.v_world_mps)
-        v_app = rigid_body_velocity_frd(p_body, v_body, pose.w_frd_radps)  # eq. (2)
-        if self._T_cam_body is not None:
-            p_cam = self._T_cam_body[:3, :3] @ p_body + self._T_cam_body[:3, 3]
-            p_cam_t, dist, in_fov = _vec3(p_cam), float(np.linalg.norm(p_cam)), self._in_fov(p_cam)
+        # Plain floats throughout: this runs on every odometry sample.
+        r = rot9(pose.q_world_body)
+        o, v, w = pose.p_world_m, pose.v_world_mps, pose.w_frd_radps
+        p = tr.p
+        dx, dy, dz = p[0] - o[0], p[1] - o[1], p[2] - o[2]
+        bx = r[0] * dx + r[3] * dy + r[6] * dz  # eq. (1)
+        by = r[1] * dx + r[4] * dy + r[7] * dz
+        bz = r[2] * dx + r[5] * dy + r[8] * dz
+        vbx = r[0] * v[0] + r[3] * v[1] + r[6] * v[2]
+        vby = r[1] * v[0] + r[4] * v[1] + r[7] * v[2]
+        vbz = r[2] * v[0] + r[5] * v[1] + r[8] * v[2]
+        # eq. (2): -v_body - w x p_body
+        v_app = (
+            -vbx - (w[1] * bz - w[2] * by),
+            -vby - (w[2] * bx - w[0] * bz),
+            -vbz - (w[0] * by - w[1] * bx),
+        )
+        if self._cam is not None:
+            p_cam = self._p_cam((bx, by, bz))
+            dist = math.sqrt(p_cam[0] * p_cam[0] + p_cam[1] * p_cam[1] + p_cam[2] * p_cam[2])
+            in_fov = self._in_fov(p_cam)
         else:
-            p_cam_t, dist, in_fov = NAN3, math.nan, False
-        sel = self._selected()
+            p_cam, dist, in_fov = NAN3, math.nan, False
+        # Between updates the static-target covariance grows by the random walk: P + q dt I.
+        grow = self.cfg.kf_process_noise_m2ps * max(t_s - tr.last_update_t_s, 0.0)
+        sel = self._sel
         return TrackEstimate(
-            t_s=t_s,
-            track_id=tr.track_id,
-            valid=True,
-            state=self._state(sel),
-            confirmed=tr.confirmed_t_s is not None,
-            selected=sel is tr,
-            p_world_ned_m=_vec3(tr.p_world_m),
-            p_body_frd_m=_vec3(p_body),
-            p_cam_m=p_cam_t,
-            v_body_frd_mps=_vec3(v_app),
-            var_world_m2=_vec3(np.diag(self._P_at(tr, t_s))),
-            distance_m=dist,
-            in_fov=in_fov,
-            hits=tr.hits,
-            last_hit_t_s=tr.last_hit_t_s,
+            t_s,
+            tr.track_id,
+            True,
+            self._state(sel),
+            tr.confirmed_t_s is not None,
+            sel is tr,
+            p,
+            (bx, by, bz),
+            p_cam,
+            v_app,
+            (tr.var + grow,) * 3,
+            dist,
+            in_fov,
+            tr.hits,
+            tr.last_hit_t_s,
         )
 
     def _invalid(self, t_s: float) -> TrackEstimate:
@@ -979,7 +1334,7 @@ class TargetTracker:
             t_s=t_s,
             track_id=-1,
             valid=False,
-            state=self._state(self._selected()),
+            state=self._state(self._sel),
             confirmed=False,
             selected=False,
             p_world_ned_m=NAN3,
@@ -992,14 +1347,6 @@ class TargetTracker:
             hits=0,
             last_hit_t_s=math.nan,
         )
-
-
-def _inv_rigid(T: FloatArray) -> FloatArray:
-    """[R^T, -R^T t; 0, 1]: exact for a rigid transform, no general matrix inverse."""
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
 
 
 def _rigid(T: FloatArray) -> bool:
