@@ -120,7 +120,7 @@ MAX_SPAWNS_PER_FOLD = 3
 MAX_POSE_SAMPLES = 4096
 # Mean-shift refinement of the densest sample: stop after this many steps or a smaller move.
 MEAN_SHIFT_STEPS = 20
-MEAN_SHIFT_TOL_M = 1e-5
+MEAN_SHIFT_TOL_M = 1e-4
 # The cluster of an initialisation: points within this many bandwidths of the density mode (the
 # bandwidth is the expected spread of one target, thesis A.4; wider clusters collect outliers).
 CLUSTER_RADIUS_BANDWIDTHS = 1.0
@@ -338,17 +338,18 @@ def kde_density(points_m: ArrayLike, bandwidth_m: float) -> FloatArray:
 
 def _mean_shift(x: FloatArray, start: FloatArray, bandwidth_m: float) -> FloatArray:
     # x <- sum_j K(x - x_j) x_j / sum_j K(x - x_j), from a sample (whose own kernel keeps sum > 0)
-    m = start
+    x = x - start  # about the start: keeps |a|^2 + |b|^2 - 2ab exact far from the origin
+    m = np.zeros(3)
     c = -0.5 / (bandwidth_m * bandwidth_m)
+    sq = np.einsum("ij,ij->i", x, x)
     for _ in range(MEAN_SHIFT_STEPS):
-        d = x - m
-        k = np.exp(np.einsum("ij,ij->i", d, d) * c)
+        k = np.exp(np.minimum((sq - 2.0 * (x @ m) + m @ m) * c, 0.0))
         m_next = k @ x / k.sum()
-        moved = float(np.linalg.norm(m_next - m))
+        step = m_next - m
         m = m_next
-        if moved < MEAN_SHIFT_TOL_M:
+        if step @ step < MEAN_SHIFT_TOL_M * MEAN_SHIFT_TOL_M:
             break
-    return m
+    return m + start
 
 
 def kde_mode(points_m: ArrayLike, bandwidth_m: float) -> FloatArray:
@@ -621,28 +622,41 @@ class _Track:
 
 
 class _Candidates:
-    """Unassigned detections (world frame, compact rows [0, count)) with each one's KDE density,
-    density_i = sum_j K(x_i - x_j), kept up to date as points come and go: adding c points and
-    dropping r costs O((c + r) M), so the densest point is one argmax and the O(M^2) pass (milliseconds
-    for 512 points) is never made."""
+    """Unassigned detections (world frame) in a ring of slots, in arrival order, with their pairwise
+    kernel matrix and each one's KDE density, density_i = sum_j K(x_i - x_j) over the live slots.
+    A point's kernels are computed once, when it arrives (against the live ring segment, usually one
+    contiguous slice); leaving costs a row sum. So the densest point is one argmax and the O(M^2)
+    pass (milliseconds for 512 points: it would block the odometry path) is never made. 2 MB."""
 
     def __init__(self, capacity: int, bandwidth_m: float) -> None:
         self.capacity = capacity
-        rows = 2 * capacity  # a fold appends up to `capacity` new rows before the old ones go
-        self.p = np.zeros((rows, 3))  # relative to `origin`: keeps |a|^2 + |b|^2 - 2ab exact
-        self.sq = np.zeros(rows)  # |p|^2
-        self.t = np.zeros(rows)
-        self.density = np.zeros(rows)
-        self.count = 0
+        self.slots = np.arange(capacity)
+        self.p = np.zeros((capacity, 3))  # relative to `origin`: keeps |a|^2 + |b|^2 - 2ab exact
+        self.sq = np.zeros(capacity)  # |p|^2
+        self.t = np.zeros(capacity)
+        self.K = np.zeros((capacity, capacity))
+        self.density = np.zeros(capacity)
+        self.alive = np.zeros(capacity, dtype=bool)
+        self.count = 0  # live points
+        self.head = 0  # the next slot to fill
+        self.used = 0  # slots [head - used, head) (mod capacity): every live point, and holes
         self.origin: FloatArray | None = None
         self._c = -0.5 / (bandwidth_m * bandwidth_m)
 
     def clear(self) -> None:
-        self.count = 0
+        self.alive[:] = False
+        self.count = self.head = self.used = 0
         self.origin = None
 
+    def _segment(self) -> Any:
+        lo = (self.head - self.used) % self.capacity
+        if lo + self.used <= self.capacity:
+            return slice(lo, lo + self.used)
+        return np.r_[lo : self.capacity, 0 : self.head]  # wrapped round: two pieces
+
     def live(self) -> NDArray[np.int64]:
-        return np.arange(self.count)
+        seg = self._segment()
+        return self.slots[seg][self.alive[seg]]
 
     def world(self, idx: Any) -> FloatArray:
         assert self.origin is not None
@@ -651,58 +665,79 @@ class _Candidates:
     def fold(self, p_world: FloatArray, t_s: FloatArray, before_t_s: float) -> int:
         """Drop the points seen before `before_t_s` and add the new ones (those not too old); returns
         how many of the oldest were dropped beyond that to make room."""
-        n, cap = self.count, self.capacity
-        fresh = t_s >= before_t_s
-        p_world, t_s = p_world[fresh][-cap:], t_s[fresh][-cap:]
-        gone = self.t[:n] < before_t_s
-        dropped = max(0, n - int(gone.sum()) + len(p_world) - cap)
-        if dropped:  # the oldest of the kept ones make room
-            kept = np.flatnonzero(~gone)
-            gone[kept[np.argsort(self.t[kept], kind="stable")[:dropped]]] = True
-        if self.origin is None and len(p_world):
+        cap = self.capacity
+        if len(t_s) and not t_s.min() >= before_t_s:
+            fresh = t_s >= before_t_s
+            p_world, t_s = p_world[fresh], t_s[fresh]
+        p_world, t_s = p_world[-cap:], t_s[-cap:]
+        seg = self._segment()
+        old = self.alive[seg] & (self.t[seg] < before_t_s)  # by capture time: late frames come out of order
+        if old.any():
+            self.remove(self.slots[seg][old])
+        c = len(p_world)
+        dropped = 0
+        if self.used + c > cap:  # the ring is full: the earliest arrivals make room
+            first = np.arange(self.head - self.used, self.head - self.used + (self.used + c - cap)) % cap
+            gone = first[self.alive[first]]
+            dropped = len(gone)
+            self.remove(gone)
+            self.used = min(self.used, cap - c)
+        if c == 0:
+            return dropped
+        if self.origin is None:
             self.origin = p_world[0].copy()
-        self._apply(p_world, t_s, np.flatnonzero(gone))
+        s: Any = (
+            slice(self.head, self.head + c)
+            if self.head + c <= cap
+            else np.arange(self.head, self.head + c) % cap
+        )
+        self.head = (self.head + c) % cap
+        self.used += c
+        q = p_world - self.origin
+        sq = np.einsum("ij,ij->i", q, q)
+        self.p[s], self.sq[s], self.t[s] = q, sq, t_s
+        self.alive[s] = True
+        seg = self._segment()
+        # K(new, the segment), d^2 = |a|^2 + |b|^2 - 2 a.b (clipped at 0), zero for its holes
+        d2 = self.p[seg] @ (-2.0 * q.T)
+        d2 += self.sq[seg, None]
+        d2 += sq
+        k = np.exp(np.minimum(d2 * self._c, 0.0)) * self.alive[seg, None]  # (segment, new)
+        if isinstance(s, slice) and isinstance(seg, slice):
+            self.K[seg, s] = k
+            self.K[s, seg] = k.T
+        else:
+            rows, cols = self.slots[seg], self.slots[s]
+            self.K[np.ix_(rows, cols)] = k
+            self.K[np.ix_(cols, rows)] = k.T
+        self.density[seg] += k.sum(axis=1)
+        self.density[s] = k.sum(axis=0)  # the new ones: against every live point, themselves included
+        self.count += c
         return dropped
 
     def remove(self, idx: NDArray[np.int64]) -> None:
-        self._apply(np.zeros((0, 3)), np.zeros(0), idx)
-
-    def _apply(self, p_world: FloatArray, t_s: FloatArray, gone: NDArray[np.int64]) -> None:
-        c, r = len(p_world), len(gone)
-        if c == 0 and r == 0:
+        if len(idx) == 0:
             return
-        n = self.count
-        m = n + c
-        if c:
-            assert self.origin is not None
-            q = p_world - self.origin
-            self.p[n:m], self.sq[n:m], self.t[n:m] = q, (q * q).sum(axis=1), t_s
-        # One kernel block for both: rows = the new points, then the gone ones; columns = every row.
-        b = np.concatenate((self.p[n:m], self.p[gone]))
-        sq_b = np.concatenate((self.sq[n:m], self.sq[gone]))
-        d2 = sq_b[:, None] + self.sq[:m] - 2.0 * (b @ self.p[:m].T)
-        k = np.exp(np.maximum(d2, 0.0) * self._c)
-        sign = np.ones(c + r)
-        sign[c:] = -1.0
-        self.density[:m] += sign @ k
-        stays = np.ones(m)
-        stays[gone] = 0.0
-        self.density[n:m] = k[:c] @ stays  # the new ones: against every point that stays, themselves included
-        if r:
-            keep = stays.astype(bool)
-            m2 = m - r
-            self.p[:m2], self.sq[:m2], self.t[:m2] = self.p[:m][keep], self.sq[:m][keep], self.t[:m][keep]
-            self.density[:m2] = self.density[:m][keep]
-            m = m2
-        self.count = m
+        self.alive[idx] = False
+        self.count -= len(idx)
+        # Every live pair's kernel is in both rows (written when the later one arrived); a dead slot's
+        # row and column are stale until the slot is reused, and its density is never read.
+        self.density -= self.K[idx].sum(axis=0)
+        if self.count == 0:
+            self.used = 0
+            return
+        alive = self.alive[self._segment()]
+        self.used -= int(alive.argmax())  # no holes at the ring's tail
 
     def densest(self) -> int:
-        return int(np.argmax(self.density[: self.count]))
+        seg = self._segment()
+        return int(self.slots[seg][np.where(self.alive[seg], self.density[seg], -1.0).argmax()])
 
     def within(self, i: int, radius_m: float) -> NDArray[np.int64]:
-        """Rows within radius_m of row i (i itself included)."""
-        d = self.p[: self.count] - self.p[i]
-        return np.flatnonzero((d * d).sum(axis=1) <= radius_m * radius_m)
+        """Live slots within radius_m of slot i (i itself included)."""
+        seg = self._segment()
+        d = self.p[seg] - self.p[i]
+        return self.slots[seg][(np.einsum("ij,ij->i", d, d) <= radius_m * radius_m) & self.alive[seg]]
 
 
 # --- the tracker ------------------------------------------------------------------------------------

@@ -91,7 +91,7 @@ def test_candidate_densities_stay_equal_to_a_full_kde(seq, capacity, window):
         p = np.array(pts, dtype=np.float64).reshape(-1, 3) + np.array([100.0, -50.0, 3.0])  # far from 0
         cand.fold(p, np.full(len(p), t), t - window)
         if removals and cand.count:
-            cand.remove(np.arange(min(removals, cand.count))[::2])
+            cand.remove(cand.live()[:removals][::2])
         live = cand.live()
         assert cand.count <= capacity
         assert np.all(cand.t[live] >= t - window)
