@@ -39,6 +39,9 @@ FloatArray = NDArray[np.float64]
 
 DIM = 6  # (linear x, y, z, angular x, y, z)
 FRAME_BODY = "body_frd"  # every flightd policy: body FRD, about the body origin
+# A summed metric whose largest eigenvalue is below this has no authority: treated as zero (a subnormal
+# one would overflow 1/lambda in the pseudo-inverse).
+MIN_METRIC_EIGENVALUE = 1e-12
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -199,7 +202,7 @@ def resolve(
         S, f = np.zeros((DIM, DIM)), np.zeros(DIM)
     lam_S, V = np.linalg.eigh(S)
     top = float(np.max(np.abs(lam_S)))
-    if top > 0.0:
+    if top > MIN_METRIC_EIGENVALUE:
         # pinv through the eigen-decomposition of the symmetric sum: V diag(1/λ for λ > rcond λ_max) V^T.
         keep = lam_S > cfg.rcond * top
         inv = np.where(keep, 1.0 / np.where(keep, lam_S, 1.0), 0.0)

@@ -199,3 +199,11 @@ def test_result_is_finite_and_within_clamps_whatever_the_inputs(items):
     assert np.linalg.norm(out[:3]) <= cfg.max_linear_mps2 + 1e-9
     assert np.linalg.norm(out[3:]) <= cfg.max_angular_radps2 + 1e-9
     assert len(dbg.terms) == len(outs)
+
+
+def test_a_metric_too_small_to_invert_gives_no_command_rather_than_nan():
+    # Found by hypothesis: a subnormal metric passed the relative cut-off and 1/lambda overflowed.
+    tiny = PolicyOutput("tiny", np.ones(6), np.full((6, 6), 3.56e-322))
+    out, dbg = resolve([tiny], {"tiny": 1.0}, WIDE)
+    np.testing.assert_array_equal(out, np.zeros(6))
+    assert "non_finite_result" not in dbg.rejected
