@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from flightd.harness import GcsObserver, SitlPorts, read_truth, start_daemon, start_sim
+from flightd.harness import GcsObserver, SitlPorts, read_truth, start_daemon, start_sim, watch_flight
 
 DEMO_TIMEOUT_S = 420.0  # wall-clock cap on one run at speed 1
 ABORT_GIVE_UP_S = 10.0  # an aborted mission hovering this long (nobody re-engages): the run has failed
@@ -55,7 +55,12 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
     gcs = GcsObserver(ports.gcs)
     await gcs.start()
     daemon = await start_daemon(ports, profile=profile, overrides=(f"sensors.sim_port={sensor_port}",))
-    result: dict[str, Any] = {"seed": seed, "speed": speed, "scenario": scenario or "built-in", "profile": profile}
+    result: dict[str, Any] = {
+        "seed": seed,
+        "speed": speed,
+        "scenario": scenario or "built-in",
+        "profile": profile,
+    }
     reason = ""
     try:
 
@@ -66,8 +71,9 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
         say(f"sim up (offboard {ports.offboard}, gcs {ports.gcs}, sensors {sensor_port}); daemon starting")
         seen = 0
         abort_wall_s: float | None = None
-        deadline = time.monotonic() + DEMO_TIMEOUT_S / max(1.0, speed)
-        while time.monotonic() < deadline:
+
+        def progress() -> str | None:
+            nonlocal seen, abort_wall_s
             for e in daemon.events[seen:]:
                 if e.get("event") in MISSION_EVENTS:
                     detail = {
@@ -75,27 +81,16 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
                     }
                     say(f"daemon: {e.get('event')} {detail}")
             seen = len(daemon.events)
-            states = daemon.find("control state")
-            if any(d.get("mode") == "done" for d in states) and not gcs.armed and gcs.heartbeats > 0:
-                break
             aborts = [d for d in daemon.find("mission state") if d.get("state") in ("abort", "acquire")]
             if aborts and aborts[-1].get("state") == "abort":
                 abort_wall_s = abort_wall_s if abort_wall_s is not None else time.monotonic()
                 if time.monotonic() - abort_wall_s > ABORT_GIVE_UP_S / max(1.0, speed):
-                    reason = f"mission aborted: {aborts[-1].get('reason', '')}"
-                    break
+                    return f"mission aborted: {aborts[-1].get('reason', '')}"
             else:
                 abort_wall_s = None
-            holds = [d for d in states if d.get("mode") == "hold"]
-            if holds:
-                reason = f"control hold: {holds[0].get('reason', '')}"
-                break
-            if daemon.proc.returncode is not None:
-                reason = f"daemon exited with {daemon.proc.returncode}"
-                break
-            await asyncio.sleep(0.1)
-        else:
-            reason = f"timed out after {DEMO_TIMEOUT_S / max(1.0, speed):.0f}s (mode {gcs.mode})"
+            return None
+
+        reason = await watch_flight(daemon, gcs, DEMO_TIMEOUT_S / max(1.0, speed), progress)
         say(f"vehicle: mode {gcs.mode}, armed {gcs.armed}")
     finally:
         rc_daemon = await daemon.stop()
@@ -220,7 +215,9 @@ def plot(results: list[dict[str, Any]], truth_paths: list[str], path: str) -> No
     for res in results:
         tr = res.get("mission_timeline", [])
         if tr:
-            ax[2].step([x[0] for x in tr], [order.index(x[1]) if x[1] in order else -1 for x in tr], where="post")
+            ax[2].step(
+                [x[0] for x in tr], [order.index(x[1]) if x[1] in order else -1 for x in tr], where="post"
+            )
     ax[2].set_yticks(range(len(order)), order)
     ax[2].set_xlabel("sim time [s]")
     ax[2].set_title("mission state")
@@ -232,7 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="flightd demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--scenario", default=DEFAULT_SCENARIO, help=f"simulator scenario YAML ({DEFAULT_SCENARIO})")
+    ap.add_argument(
+        "--scenario", default=DEFAULT_SCENARIO, help=f"simulator scenario YAML ({DEFAULT_SCENARIO})"
+    )
     ap.add_argument("--profile", default=DEFAULT_PROFILE, help=f"daemon profile ({DEFAULT_PROFILE})")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--runs", type=int, default=1, help="runs with seeds seed, seed+1, ...")
@@ -282,7 +281,9 @@ def print_table(results: list[dict[str, Any]]) -> None:
     ok = [r for r in results if r["success"]]
     errs = sorted(r["ee_error_mm"] for r in results if r.get("ee_error_mm") is not None)
     print()
-    print(f"{'seed':>5} {'success':>8} {'ee_error_mm':>12} {'contact_s':>10} {'held_s':>7} {'aborts':>7} {'trk_cm':>7}")
+    print(
+        f"{'seed':>5} {'success':>8} {'ee_error_mm':>12} {'contact_s':>10} {'held_s':>7} {'aborts':>7} {'trk_cm':>7}"
+    )
     for r in results:
         print(
             f"{r['seed']:>5} {r['success']!s:>8} {r.get('ee_error_mm')!s:>12} "
@@ -290,4 +291,6 @@ def print_table(results: list[dict[str, Any]]) -> None:
             f"{r.get('tracker_error_cm')!s:>7}"
         )
     p95 = errs[min(len(errs) - 1, math.ceil(0.95 * len(errs)) - 1)] if errs else None
-    print(f"success {len(ok)}/{len(results)}; ee_error_mm median {statistics.median(errs) if errs else None}, p95 {p95}")
+    print(
+        f"success {len(ok)}/{len(results)}; ee_error_mm median {statistics.median(errs) if errs else None}, p95 {p95}"
+    )

@@ -14,7 +14,7 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -247,6 +247,32 @@ class GcsObserver:
             f"GCS observer: {what} not seen within {timeout_s}s (mode={self.mode}, "
             f"armed={self.armed}, p={self.p_ned_m})"
         )
+
+
+async def watch_flight(
+    daemon: Proc,
+    gcs: GcsObserver,
+    timeout_s: float,
+    on_tick: Callable[[], str | None] | None = None,
+    poll_s: float = 0.1,
+) -> str:
+    """Poll a flight until the plan is done and the vehicle disarmed; returns why it stopped early
+    ("" when it finished): a control hold, the daemon exiting, `on_tick`'s reason (it also prints
+    progress), or the timeout."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if on_tick is not None and (why := on_tick()):
+            return why
+        states = daemon.find("control state")
+        if any(d.get("mode") == "done" for d in states) and not gcs.armed and gcs.heartbeats > 0:
+            return ""
+        holds = [d for d in states if d.get("mode") == "hold"]
+        if holds:
+            return f"control hold: {holds[0].get('reason', '')}"
+        if daemon.proc.returncode is not None:
+            return f"daemon exited with {daemon.proc.returncode}"
+        await asyncio.sleep(poll_s)
+    return f"timed out after {timeout_s:.0f}s (mode {gcs.mode})"
 
 
 def read_truth(path: str | Path) -> list[dict[str, Any]]:

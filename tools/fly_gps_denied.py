@@ -29,7 +29,14 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from flightd.config import load_profile  # noqa: E402
-from flightd.harness import GcsObserver, SitlPorts, read_truth, start_daemon, start_sim  # noqa: E402
+from flightd.harness import (  # noqa: E402
+    GcsObserver,
+    SitlPorts,
+    read_truth,
+    start_daemon,
+    start_sim,
+    watch_flight,
+)
 
 PROFILE = "profiles/sitl_gps_denied.yaml"
 SCENARIO = "profiles/scenarios/gps_denied.yaml"
@@ -87,7 +94,11 @@ def score(truth: list[dict[str, Any]], steps_t: dict[int, float], profile_path: 
         "corner_error_m": [round(float(np.min(np.linalg.norm(p[sel] - w, axis=1))), 4) for w in wps],
         "waypoints_m": wps.round(4).tolist(),
     }
-    est = [(r["t_s"], r["est_p_ned_m"], r["p_ned_m"]) for r in truth if "est_p_ned_m" in r and t0 <= r["t_s"] <= t1]
+    est = [
+        (r["t_s"], r["est_p_ned_m"], r["p_ned_m"])
+        for r in truth
+        if "est_p_ned_m" in r and t0 <= r["t_s"] <= t1
+    ]
     if est:
         err = np.linalg.norm(np.array([e[1] for e in est]) - np.array([e[2] for e in est]), axis=1)
         out["estimate_err_max_m"] = round(float(err.max()), 4)
@@ -135,34 +146,30 @@ async def fly(
     ports = SitlPorts.pick()
     with tempfile.TemporaryDirectory(prefix="gps-denied-") as tmp:
         truth_path = str(Path(tmp) / "truth.jsonl")
-        sim = await start_sim(ports, scenario=scenario, speed=speed, seed=seed, truth_log=truth_path, extra=("--vo-port", "0"))
+        sim = await start_sim(
+            ports, scenario=scenario, speed=speed, seed=seed, truth_log=truth_path, extra=("--vo-port", "0")
+        )
         vo_port = sim.find("sim ready")[0]["vo_port"]
         gcs = GcsObserver(ports.gcs)
         await gcs.start()
-        daemon = await start_daemon(ports, profile=profile, overrides=(f"vision_odometry.sim_port={vo_port}",))
+        daemon = await start_daemon(
+            ports, profile=profile, overrides=(f"vision_odometry.sim_port={vo_port}",)
+        )
         t0 = time.monotonic()
-        reason = ""
+        seen = 0
+
+        def progress() -> None:
+            nonlocal seen
+            for e in daemon.find("plan step")[seen:]:
+                if not quiet:
+                    print(
+                        f"[{time.monotonic() - t0:6.1f}s] plan step {e.get('index')}: {e.get('name')}",
+                        flush=True,
+                    )
+            seen = len(daemon.find("plan step"))
+
         try:
-            deadline = t0 + FLIGHT_TIMEOUT_S / max(1.0, speed)
-            seen = 0
-            while time.monotonic() < deadline:
-                for e in daemon.find("plan step")[seen:]:
-                    if not quiet:
-                        print(f"[{time.monotonic() - t0:6.1f}s] plan step {e.get('index')}: {e.get('name')}", flush=True)
-                seen = len(daemon.find("plan step"))
-                states = daemon.find("control state")
-                if any(d.get("mode") == "done" for d in states) and not gcs.armed and gcs.heartbeats > 0:
-                    break
-                holds = [d for d in states if d.get("mode") == "hold"]
-                if holds:
-                    reason = f"control hold: {holds[0].get('reason', '')}"
-                    break
-                if daemon.proc.returncode is not None:
-                    reason = f"daemon exited with {daemon.proc.returncode}"
-                    break
-                await asyncio.sleep(0.2)
-            else:
-                reason = f"timed out (mode {gcs.mode})"
+            reason = await watch_flight(daemon, gcs, FLIGHT_TIMEOUT_S / max(1.0, speed), progress, poll_s=0.2)
         finally:
             await daemon.stop()
             await gcs.close()
@@ -171,7 +178,7 @@ async def fly(
         if logs:
             _keep_logs(Path(logs), {p.name: p.lines for p in (sim, daemon)}, truth)
     steps_t = {int(e["index"]): float(e["t_s"]) for e in daemon.find("plan step")}
-    result = score(truth, steps_t, profile) if truth else {"finished": False}
+    result: dict[str, Any] = score(truth, steps_t, profile) if truth else {"finished": False}
     vo = daemon.find("vision odometry")
     stopped = sim.find("sim stopped")
     result["vision_odometry"] = vo[-1] if vo else None
@@ -190,11 +197,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--profile", default=PROFILE)
     ap.add_argument("--scenario", default=SCENARIO)
-    ap.add_argument("--plot", default="out/gps_denied.png", help="PNG of path vs flown (top view); '' for none")
+    ap.add_argument(
+        "--plot", default="out/gps_denied.png", help="PNG of path vs flown (top view); '' for none"
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--logs", default=None, metavar="DIR", help="keep the sim and daemon logs and the truth log here")
+    ap.add_argument(
+        "--logs", default=None, metavar="DIR", help="keep the sim and daemon logs and the truth log here"
+    )
     args = ap.parse_args(argv)
-    result = asyncio.run(fly(args.speed, args.seed, args.profile, args.scenario, quiet=args.json, logs=args.logs))
+    result = asyncio.run(
+        fly(args.speed, args.seed, args.profile, args.scenario, quiet=args.json, logs=args.logs)
+    )
     if args.plot and result.get("finished"):
         plot(result, args.plot)
         result["plot"] = args.plot
