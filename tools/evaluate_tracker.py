@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from flightd.geometry import q_conj, q_from_euler, q_from_rotvec, q_mul, q_rotate, q_to_rotvec
-from flightd.msgs import Detections3D, Odometry, TargetPoint
+from flightd.msgs import Detections3D, Odometry, Quat, TargetPoint
 from flightd.perception.extrinsics import RigExtrinsics, inv_T
 from flightd.tracking import TargetTracker, TrackerConfig
 
@@ -75,8 +75,12 @@ class Sway:
             rng.uniform(0.1, 0.4, 3),
         )
 
+    def offset(self, t: float) -> np.ndarray:
+        """Translation away from the hover point (world NED)."""
+        return self.amp_m * np.sin(2 * math.pi * self.f_hz * t + self.phase[:3])
+
     def p(self, t: float) -> np.ndarray:
-        return self.amp_m * np.sin(2 * math.pi * self.f_hz * t + self.phase[:3]) + np.array([0.0, 0.0, -1.5])
+        return self.offset(t) + np.array([0.0, 0.0, -1.5])
 
     def v(self, t: float) -> np.ndarray:
         return self.amp_m * 2 * math.pi * self.f_hz * np.cos(2 * math.pi * self.f_hz * t + self.phase[:3])
@@ -94,6 +98,31 @@ class Sway:
         return T_CAM_BODY[:3, :3] @ p_body + T_CAM_BODY[:3, 3]
 
 
+class DriftingOdometry:
+    """What a VIO-fused EKF reports for a true trajectory: the true pose seen through a frame that
+    drifts (position random walk DRIFT_M_PER_SQRT_S, yaw random walk YAW_DRIFT_RAD_PER_SQRT_S),
+    plus white noise on position, velocity and body rates. Call `report` once per tick, in time
+    order, every `dt_s`; it draws from `rng` (3 + 1 + 3 + 3 + 3 normals a tick, in that order)."""
+
+    def __init__(self, rng: np.random.Generator, dt_s: float) -> None:
+        self.rng = rng
+        self.dt_s = dt_s
+        self.drift_m = np.zeros(3)
+        self.yaw_drift_rad = 0.0
+
+    def report(self, t: float, p: np.ndarray, v: np.ndarray, q: Quat, w: np.ndarray) -> Odometry:
+        rng, dt = self.rng, self.dt_s
+        self.drift_m += rng.normal(0.0, DRIFT_M_PER_SQRT_S * math.sqrt(dt), 3)
+        self.yaw_drift_rad += rng.normal(0.0, YAW_DRIFT_RAD_PER_SQRT_S * math.sqrt(dt))
+        q_drift = q_from_rotvec(0.0, 0.0, self.yaw_drift_rad)
+        # Reported pose: the true one seen through a drifting frame (T_report_true = drift, yaw).
+        p_rep = np.asarray(q_rotate(q_drift, tuple(p))) + self.drift_m + rng.normal(0, POS_NOISE_M, 3)
+        v_rep = np.asarray(q_rotate(q_drift, tuple(v))) + rng.normal(0, VEL_NOISE_MPS, 3)
+        q_rep = q_mul(q_drift, q)
+        w_rep = w + rng.normal(0, RATE_NOISE_RADPS, 3)
+        return Odometry(t, tuple(p_rep), tuple(v_rep), q_rep, tuple(w_rep))  # type: ignore[arg-type]
+
+
 def _point(p_cam: np.ndarray) -> TargetPoint:
     return TargetPoint((float(p_cam[0]), float(p_cam[1]), float(p_cam[2])), True, 0.0, 0.0, 1.0)
 
@@ -106,23 +135,14 @@ def run_one(cfg: TrackerConfig, range_m: float, seed: int, duration_s: float) ->
     tp, half = TP_RATE[range_m], OUTLIER_HALF_WIDTH_PER_M * range_m
     sigma = SIGMA_M + SIGMA_PER_M * range_m
     tr = TargetTracker(cfg)
-    drift = np.zeros(3)
-    yaw_drift = 0.0
     dt = 1.0 / ODOM_HZ
+    odometry = DriftingOdometry(rng, dt)
     every = round(ODOM_HZ / DET_HZ)
     errs: list[float] = []
     valid = ticks = 0
     for i in range(round(duration_s * ODOM_HZ) + 1):
         t = i * dt
-        drift += rng.normal(0.0, DRIFT_M_PER_SQRT_S * math.sqrt(dt), 3)
-        yaw_drift += rng.normal(0.0, YAW_DRIFT_RAD_PER_SQRT_S * math.sqrt(dt))
-        q_drift = q_from_rotvec(0.0, 0.0, yaw_drift)
-        # Reported pose: the true one seen through a drifting frame (T_report_true = drift, yaw).
-        p_rep = np.asarray(q_rotate(q_drift, tuple(sway.p(t)))) + drift + rng.normal(0, POS_NOISE_M, 3)
-        v_rep = np.asarray(q_rotate(q_drift, tuple(sway.v(t)))) + rng.normal(0, VEL_NOISE_MPS, 3)
-        q_rep = q_mul(q_drift, sway.q(t))
-        w_rep = sway.w(t) + rng.normal(0, RATE_NOISE_RADPS, 3)
-        tr.on_odometry(Odometry(t, tuple(p_rep), tuple(v_rep), q_rep, tuple(w_rep)))  # type: ignore[arg-type]
+        tr.on_odometry(odometry.report(t, sway.p(t), sway.v(t), sway.q(t), sway.w(t)))
         if i % every == 0:
             pts = []
             if rng.random() < tp:
