@@ -538,8 +538,10 @@ def plot(res: Results, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     spec = res.spec
+    style = {"replace": "-", "average": "--", "kde_average": ":", "kalman": "-."}  # average ~ kde_average
     centres = [0.5 * (a + b) for a, b in zip(spec.edges[:-1], spec.edges[1:], strict=True)]
     fig, axes = plt.subplots(
         len(spec.detectors),
@@ -554,17 +556,22 @@ def plot(res: Results, path: Path) -> None:
             ax = axes[r][c]
             for u in spec.updates:
                 y = [100 * b.mean_error_m if b.valid else math.nan for b in res.bins[d, m, u]]
-                ax.plot(centres, y, marker="o", label=u)
+                ax.plot(centres, y, style.get(u, "-"), marker="o", label=u)
             ax.set_title(f"{d} detector, {m} depth")
             ax.set_yscale("log")
             ax.grid(True, which="both", alpha=0.3)
+            cm = FuncFormatter(lambda v, _: f"{v:g}")
+            ax.yaxis.set_major_formatter(cm)
+            ax.yaxis.set_minor_formatter(cm)
+            ax.set_xticks(spec.edges)
             if r == len(spec.detectors) - 1:
                 ax.set_xlabel("true camera-to-target distance (m)")
             if c == 0:
                 ax.set_ylabel("mean estimate error (cm)")
     axes[0][-1].legend(title="update")
     fig.suptitle(
-        f"Tracker error vs distance, simulated approach ({spec.seeds} seeds, drifting odometry); cf. thesis Fig. 4.3"
+        f"Tracker error vs distance, simulated approach ({spec.seeds} seed{'s' * (spec.seeds != 1)}, "
+        "drifting odometry); cf. thesis Fig. 4.3"
     )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

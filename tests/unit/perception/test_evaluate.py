@@ -3,13 +3,11 @@ truth, the hand-held view draws, and the evaluation loop and CLI on a small simu
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -20,20 +18,13 @@ from flightd.perception.blob import BlobDetector
 from flightd.schema import load
 from flightd.sim.scene import DISTRACTOR_KINDS, Scene, SceneConfig
 
+from ..tool_loader import load_tool
+
 REPO = Path(__file__).resolve().parents[3]
 TOOL = REPO / "tools" / "evaluate_detectors.py"
 
 
-def _load_tool() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("evaluate_detectors", TOOL)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
-
-
-ev = _load_tool()
+ev = load_tool("evaluate_detectors")
 
 
 def small_scene(**sections: Any) -> Scene:

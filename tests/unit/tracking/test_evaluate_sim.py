@@ -3,13 +3,9 @@ hand-made numbers, the scripted approach's geometry, and one short end-to-end ru
 
 from __future__ import annotations
 
-import importlib.util
 import itertools
 import json
 import math
-import sys
-from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -18,20 +14,9 @@ import pytest
 from flightd.perception.extrinsics import RigExtrinsics
 from flightd.sim.scene import Scene
 
-REPO = Path(__file__).resolve().parents[3]
-TOOL = REPO / "tools" / "evaluate_tracking_sim.py"
+from ..tool_loader import load_tool
 
-
-def _load_tool() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("evaluate_tracking_sim", TOOL)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve their annotations through sys.modules
-    spec.loader.exec_module(module)
-    return module
-
-
-ev = _load_tool()
+ev = load_tool("evaluate_tracking_sim")
 EDGES = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5)
 
 
