@@ -42,13 +42,61 @@ Ticks of all seeds are pooled. Empty bins (no valid tick) print as "-" and are n
 No tick is removed: where `replace` runs away (thesis: "Error measurements where the target had
 clearly unrecoverably deviated ... were removed"), the mean shows it; the JSON also holds medians.
 
-Results (defaults: 3 seeds x 32 s, 320 frames per seed; see docs/fig43_tracker_sim.png / .json):
-(filled in below after the run)
+Results (defaults: seeds 0-2, 32 s = 320 frames each, 3.6 -> 0.6 m; 231 s wall on the shared 2-core
+machine, ~165 s of it rendering + detectors + depth, ~80 s the 48 tracker runs; docs/fig43_tracker_sim.png
+and .json). Mean error in cm; every cell had a valid estimate on 100 % of its ticks:
+
+    detector depth   update       0.5-1  1-1.5  1.5-2  2-2.5  2.5-3  3-3.5 m
+    blob     plane   replace        1.2    1.2    1.3    1.2    1.2    2.6
+    blob     plane   average        1.7    1.6    1.5    1.4    1.7    2.8
+    blob     plane   kde_average    1.7    1.6    1.5    1.4    1.7    2.8
+    blob     plane   kalman         1.5    1.5    1.5    1.5    1.8    2.8
+    blob     fusion  replace        0.8    0.9    1.0    1.0    1.1    2.5
+    blob     fusion  average        1.4    1.4    1.3    1.3    1.6    2.7
+    blob     fusion  kde_average    1.4    1.4    1.3    1.3    1.6    2.7
+    blob     fusion  kalman         1.1    1.2    1.2    1.4    1.7    2.7
+    yolo     plane   replace        1.2    1.2    1.3    1.2    1.2    1.3
+    yolo     plane   average        1.7    1.6    1.5    1.4    1.7    1.5
+    yolo     plane   kde_average    1.7    1.6    1.5    1.4    1.7    1.5
+    yolo     plane   kalman         1.5    1.5    1.5    1.5    1.8    1.5
+    yolo     fusion  replace        0.8    0.9    1.0    1.0    1.1    1.2
+    yolo     fusion  average        1.4    1.4    1.3    1.3    1.6    1.4
+    yolo     fusion  kde_average    1.4    1.4    1.3    1.3    1.6    1.4
+    yolo     fusion  kalman         1.1    1.2    1.2    1.4    1.7    1.4
+
+    streams: blob ~10 off-target points per frame, a point on the hole in 98-100 % of the frames
+    of every bin; yolo 0.07 off-target per frame, on the hole in 100 % (92 % at 0.5-1 m).
+
+What this does and does not reproduce of the thesis's Figure 4.3:
+- Close up the level matches (thesis: 1.1-1.2 cm), but the error does not grow in proportion to the
+  distance (thesis: ~20 cm at 3 m). The simulated chain lacks most of the causes the thesis lists:
+  the rendered hole is found to well under a millimetre across the line of sight and lifted with
+  exact intrinsics, extrinsics and timing, and the plane fit / fusion average the ToF's 1 % range
+  noise away. What is left is (a) a depth bias: the hole's opening is on the block face, 1 cm proud
+  of the wall, and the plane fit lifts it onto the wall plane (1.0 cm too far at every range); full
+  fusion sees part of the block and lands 0.3-0.9 cm too far (more at range, where the block covers
+  fewer depth pixels), which is why fusion beats the plane fit here by up to ~0.4 cm (thesis: the
+  depth method "had absolutely no influence"); (b) odometry
+  drift over the detections an estimate still holds: replace (the last detection only) is best,
+  average / kde_average (10 detections, ~1 s at 10 Hz) and kalman carry ~1 s of drift (+0.3-0.5 cm).
+- replace does not diverge with the blob detector here: with the tracker's default gate (at least
+  10 cm) no blob outlier falls inside the gate around the hole (the scene keeps distractors 5 cm
+  clear of the block and the hole is detected in ~98 % of frames, so the nearest detection in the
+  gate is the hole). The thesis's runaway needs look-alikes next to the target (its Fig. 4.2).
+- average and kde_average agree to 0.01 cm: a track's last 10 hole detections lie within a few mm of
+  each other, so the KDE weights are uniform.
+- The only detector effect is blob at 3-3.5 m (means 2.5-2.8 cm, medians 1.2-1.5 cm): with seed 0 the
+  blob detector misses the hole during the hover at ~3.7 m, so the only confirmed tracks are
+  distractors, and nearest_aim follows one ~0.7 m from the hole (11 deg off the axis, inside
+  AIM_MAX_RAD) until the hole's own track is confirmed at ~3.45 m (t ~ 3.5 s) and taken over. Most of
+  that episode lies beyond 3.5 m and is not scored; its tail is. YOLO, with almost no outliers, has no
+  such episode (thesis: with YOLO "any benefits of the more robust update methods are mostly negated").
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -579,6 +627,11 @@ def plot(res: Results, path: Path) -> None:
     plt.close(fig)
 
 
+def _repo_relative(path: Path) -> str:
+    p = path.resolve()
+    return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(path)
+
+
 def _choices(ap: argparse.ArgumentParser, opt: str, value: str, allowed: Sequence[str]) -> tuple[str, ...]:
     got = tuple(x for x in value.split(",") if x)
     bad = [x for x in got if x not in allowed]
@@ -633,17 +686,19 @@ def main(argv: list[str] | None = None) -> int:
         edges=edges,
         gate=a.gate,
     )
-    t0 = time.perf_counter()
-    res = evaluate(load_scene_config(a.scene), spec, progress=not a.no_progress)
-    res = replace(res, timing_s={**res.timing_s, "total_s": time.perf_counter() - t0})
     to_stdout = a.json == "-"
+    t0 = time.perf_counter()
+    # With JSON on stdout, whatever the modules print on the way (the daemon's log lines) goes to stderr.
+    with contextlib.redirect_stdout(sys.stderr) if to_stdout else contextlib.nullcontext():
+        res = evaluate(load_scene_config(a.scene), spec, progress=not a.no_progress)
+    res = replace(res, timing_s={**res.timing_s, "total_s": time.perf_counter() - t0})
     if not to_stdout:
         print(format_table(res))
         print(
             f"\n{spec.seeds} seed(s) x {round(duration * DET_HZ)} frames in {res.timing_s['total_s']:.0f} s"
         )
     if a.json is not None:
-        text = json.dumps(to_json(res, {"scene": str(a.scene)}), indent=2)
+        text = json.dumps(to_json(res, {"scene": _repo_relative(a.scene)}), indent=2)
         if to_stdout:
             print(text)
         else:

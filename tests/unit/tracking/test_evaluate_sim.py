@@ -192,3 +192,12 @@ def test_table_marks_empty_bins() -> None:
 def test_cli_rejects_unknown_names() -> None:
     with pytest.raises(SystemExit):
         ev.main(["--detectors", "blob,sift"])
+
+
+def test_cli_json_to_stdout_is_pure_json(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["--seeds", "1", "--frames", "30", "--start", "1.0", "--end", "0.9", "--detectors", "yolo"]
+    rc = ev.main([*argv, "--depths", "plane", "--updates", "replace", "--no-progress", "--json", "-"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)  # no table, no log line around it
+    assert [(r["detector"], r["depth"], r["update"]) for r in out["rows"]] == [("yolo", "plane", "replace")]
+    assert out["meta"]["scene"] == "profiles/scenarios/thesis_eval.yaml"
