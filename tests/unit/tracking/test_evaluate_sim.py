@@ -155,8 +155,11 @@ def test_run_near_range_error_is_small_and_far_bins_are_empty(run: dict[str, Any
     for r in run["json"]["rows"]:
         b05, b10, *far = r["bins"]
         assert b10["ticks"] > 100 and b05["ticks"] > 30  # hover at 1.2 m, end of the approach below 1 m
+        # The 1-1.5 m bin starts with the initialisation (first estimate ~0.05-0.5 s after the scored
+        # ticks begin at init_window_s); once found, the hole is kept to the end of the flight.
+        assert b10["valid_share"] > 0.6, r
+        assert b05["valid_share"] > 0.95, r
         if r["update"] in ("kde_average", "kalman"):
-            assert b10["valid_share"] > 0.9, r
             assert b10["mean_error_m"] < 0.03, r  # thesis 4.2: ~1-2 cm close up
             assert b05["mean_error_m"] < 0.03, r
         for b in far:  # never flown there: empty, not zero
