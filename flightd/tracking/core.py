@@ -40,8 +40,10 @@ refined by mean shift to the density mode, x <- sum_j K(x - x_j) x_j / sum_j K(x
 points within 4 h: farther kernels weigh < 4e-4); the points within h of it form the cluster. A
 cluster of at least `init_min_points` (counted around the densest point first, then around the
 mode) starts a tentative track; repeated for several targets. Each point's density is kept up to
-date as points come and go (O(c M) for c of them, never the O(M^2) pass), and new points are folded
-in every INITIALISE_PERIOD_S (0.2 s): one fold of 2-3 frames costs the numpy calls of one.
+date as points come and go (O(c M) for c of them, never the O(M^2) pass). New points are folded in
+with every frame while no track is confirmed (or dense clusters wait: at most MAX_CLUSTERS_PER_FOLD
+are examined per call), then every DISCOVERY_PERIOD_S (0.5 s: one fold of several frames costs the
+numpy calls of one), and not while max_tracks are live.
 
 Gating (thesis 3.1.3 and its outlook). Per track and detection, a normalised distance g <= 1 passes:
     fixed:        g = |z - x| / r0
@@ -91,6 +93,7 @@ from __future__ import annotations
 import bisect
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -108,14 +111,18 @@ NAN3: Vec3 = (math.nan, math.nan, math.nan)
 # KDE initialisation is O(M^2) in the candidates; 512 points keep it near 1 ms and cover 1.5 s of a
 # blob detector with ~8.5 outliers per true detection at 10 Hz (~140 points). Oldest dropped first.
 MAX_CANDIDATES = 512
-# The candidates' KDE is brought up to date and the initialisation checked this often (and when this
-# many detections wait): the numpy calls of one update cost as much for 8 points as for 40, so
-# folding 2-3 frames at once keeps detection batches cheap; a track starts <= 0.2 s later.
-INITIALISE_PERIOD_S = 0.2
+# While a target is confirmed, the candidates' KDE is brought up to date and further targets are
+# looked for this often (or when MAX_PENDING detections wait): the numpy calls of one fold cost as
+# much for 8 points as for 40, so folding several frames at once keeps detection batches cheap. While
+# nothing is confirmed it runs every frame: the first lock is not delayed.
+DISCOVERY_PERIOD_S = 0.5
 MAX_PENDING = 64
-# Tracks started per fold: each costs ~0.1 ms (mean shift, history), and nine look-alikes appearing at
-# once must not block the odometry path for a millisecond; the rest start at the next folds.
-MAX_SPAWNS_PER_FOLD = 3
+# Points folded in one call (whole frames): bounds the call when many waited (tracks were full).
+MAX_FOLD = 96
+# Clusters examined per fold (mean shift, then maybe a new track): each costs ~0.1-0.2 ms, and nine
+# look-alikes appearing at once must not block the odometry path for a millisecond; the others are
+# taken at the next folds (every frame while searching).
+MAX_CLUSTERS_PER_FOLD = 2
 # Samples of the pose history, whatever pose_history_s says: 10 s at 400 Hz bounds memory.
 MAX_POSE_SAMPLES = 4096
 # Mean-shift refinement of the densest sample: stop after this many steps or a smaller move.
@@ -622,10 +629,10 @@ class _Track:
 
 
 class _Candidates:
-    """Unassigned detections (world frame) in a ring of slots, in arrival order, with their pairwise
-    kernel matrix and each one's KDE density, density_i = sum_j K(x_i - x_j) over the live slots.
-    A point's kernels are computed once, when it arrives (against the live ring segment, usually one
-    contiguous slice); leaving costs a row sum. So the densest point is one argmax and the O(M^2)
+    """Unassigned detections (world frame) in slots, in arrival order, with their pairwise kernel
+    matrix and each one's KDE density, density_i = sum_j K(x_i - x_j) over the live slots. A point's
+    kernels are computed once, when it arrives (against the slice of slots in use); leaving costs a
+    row sum. So the densest point is one argmax and the O(M^2)
     pass (milliseconds for 512 points: it would block the odometry path) is never made. 2 MB."""
 
     def __init__(self, capacity: int, bandwidth_m: float) -> None:
@@ -639,7 +646,7 @@ class _Candidates:
         self.alive = np.zeros(capacity, dtype=bool)
         self.count = 0  # live points
         self.head = 0  # the next slot to fill
-        self.used = 0  # slots [head - used, head) (mod capacity): every live point, and holes
+        self.used = 0  # slots [head - used, head): every live point, and holes
         self.origin: FloatArray | None = None
         self._c = -0.5 / (bandwidth_m * bandwidth_m)
 
@@ -648,11 +655,20 @@ class _Candidates:
         self.count = self.head = self.used = 0
         self.origin = None
 
-    def _segment(self) -> Any:
-        lo = (self.head - self.used) % self.capacity
-        if lo + self.used <= self.capacity:
-            return slice(lo, lo + self.used)
-        return np.r_[lo : self.capacity, 0 : self.head]  # wrapped round: two pieces
+    def _segment(self) -> slice:
+        return slice(self.head - self.used, self.head)  # never wraps: _compact moves it to the start
+
+    def _compact(self) -> None:
+        """Move the live points to slots [0, count), kernel matrix included: runs when the next points
+        would not fit behind the last (every ~(capacity - M) / c folds), so every range is one slice."""
+        live = self.live()
+        n = len(live)
+        self.K[:n, :n] = self.K[np.ix_(live, live)]
+        self.p[:n], self.sq[:n], self.t[:n] = self.p[live], self.sq[live], self.t[live]
+        self.density[:n] = self.density[live]
+        self.alive[:] = False
+        self.alive[:n] = True
+        self.head = self.used = n
 
     def live(self) -> NDArray[np.int64]:
         seg = self._segment()
@@ -676,22 +692,18 @@ class _Candidates:
             self.remove(self.slots[seg][old])
         c = len(p_world)
         dropped = 0
-        if self.used + c > cap:  # the ring is full: the earliest arrivals make room
-            first = np.arange(self.head - self.used, self.head - self.used + (self.used + c - cap)) % cap
-            gone = first[self.alive[first]]
+        if self.count + c > cap:  # full: the earliest arrivals make room
+            gone = self.live()[: self.count + c - cap]
             dropped = len(gone)
             self.remove(gone)
-            self.used = min(self.used, cap - c)
         if c == 0:
             return dropped
+        if self.head + c > cap:
+            self._compact()
         if self.origin is None:
             self.origin = p_world[0].copy()
-        s: Any = (
-            slice(self.head, self.head + c)
-            if self.head + c <= cap
-            else np.arange(self.head, self.head + c) % cap
-        )
-        self.head = (self.head + c) % cap
+        s = slice(self.head, self.head + c)
+        self.head += c
         self.used += c
         q = p_world - self.origin
         sq = np.einsum("ij,ij->i", q, q)
@@ -703,13 +715,8 @@ class _Candidates:
         d2 += self.sq[seg, None]
         d2 += sq
         k = np.exp(np.minimum(d2 * self._c, 0.0)) * self.alive[seg, None]  # (segment, new)
-        if isinstance(s, slice) and isinstance(seg, slice):
-            self.K[seg, s] = k
-            self.K[s, seg] = k.T
-        else:
-            rows, cols = self.slots[seg], self.slots[s]
-            self.K[np.ix_(rows, cols)] = k
-            self.K[np.ix_(cols, rows)] = k.T
+        self.K[seg, s] = k
+        self.K[s, seg] = k.T
         self.density[seg] += k.sum(axis=1)
         self.density[s] = k.sum(axis=0)  # the new ones: against every live point, themselves included
         self.count += c
@@ -760,13 +767,17 @@ class TargetTracker:
         self._lock_p_world: Vec3 | None = None  # where a dropped chosen track was (re-acquire)
         self._auto_id: int | None = None  # nearest_aim's sticky choice
         self._sel: _Track | None = None  # the followed track, decided when tracks or choices change
+        self._sel_dirty = False  # a track was born, confirmed or dropped since the last decision
+        self._aimed = cfg.selection == "nearest_aim"  # the view decides: every frame
         self._ever_found = False
         self._cand = _Candidates(MAX_CANDIDATES, cfg.kde_bandwidth_m)
         self._cand_since_t_s: float | None = None
-        self._pending_t: list[float] = []  # unassigned detections not yet folded into the candidates
-        self._pending_p: list[Vec3] = []
+        # unassigned detections not yet folded into the candidates, by frame: (capture time, points)
+        self._pending: deque[tuple[float, list[Vec3]]] = deque()
+        self._pending_n = 0
         self._newest_cand_t_s = -math.inf
         self._last_fold_t_s = -math.inf
+        self._backlog = False  # the last fold stopped at MAX_CLUSTERS_PER_FOLD
         self._T_key: bytes | None = None  # the last T_body_cam accepted, as bytes (checked once)
         self._bc: tuple[float, ...] | None = None  # T_body_cam as 12 floats: R row-major, then t
         self._cam: tuple[float, ...] | None = None  # T_cam_body, the same way
@@ -895,7 +906,8 @@ class TargetTracker:
             pose = self._poses.at(self._t_s)
         if pose is not None:
             self._check_fov(t_c, pose)
-        self._reselect()
+        if self._sel_dirty or self._aimed:
+            self._reselect()
         return confirmed
 
     def predict(self, t_s: float) -> TrackEstimate:
@@ -962,7 +974,7 @@ class TargetTracker:
             operator_selected=self._operator_id is not None and self._operator_id in self._tracks,
             tracks=len(self._tracks),
             confirmed_tracks=sum(1 for tr in self._tracks.values() if tr.confirmed_t_s is not None),
-            candidates=self._cand.count + len(self._pending_p),
+            candidates=self._cand.count + self._pending_n,
             resets=tuple(sorted(self._resets.items())),
             last_reset_reason=self._last_reset_reason,
             **self._n,
@@ -1010,7 +1022,7 @@ class TargetTracker:
         out: list[Vec3] = []
         for tp in points:  # a handful per frame
             try:
-                x, y, z = _floats(tp.p_cam_m, 3)
+                x, y, z = map(float, tp.p_cam_m)  # ValueError unless three numbers
                 valid = bool(tp.valid)
             except (TypeError, ValueError, AttributeError):
                 n["nonfinite_points"] += 1
@@ -1094,46 +1106,60 @@ class TargetTracker:
         if tr.confirmed_t_s is None and tr.hits >= cfg.new_track_min_hits:
             tr.confirmed_t_s = t_c
             self._ever_found = True
+            self._sel_dirty = True
 
     def _add_candidates(self, t_c: float, p_w: list[Vec3]) -> None:
         if p_w:
             self._n["candidate_points"] += len(p_w)
             if self._cand_since_t_s is None:
                 self._cand_since_t_s = t_c
-            self._pending_t.extend([t_c] * len(p_w))
-            self._pending_p.extend(p_w)
+            self._pending.append((t_c, p_w))
+            self._pending_n += len(p_w)
         if t_c > self._newest_cand_t_s:
             self._newest_cand_t_s = t_c
 
     def _initialise(self, t_c: float, cam_world: Vec3) -> None:
         """KDE over the candidate window: each dense enough cluster starts a tentative track."""
         cfg = self.cfg
-        if not t_c - self._last_fold_t_s >= INITIALISE_PERIOD_S and len(self._pending_p) < MAX_PENDING:
+        # Late frames can arrive out of order: the window is by capture time against the newest.
+        before = self._newest_cand_t_s - cfg.init_window_s
+        pending = self._pending
+        while pending and pending[0][0] < before:  # too old to matter: never folded in
+            self._pending_n -= len(pending.popleft()[1])
+        if len(self._tracks) >= cfg.max_tracks:
+            return  # no room for another track: the candidates wait, and age out at the next fold
+        # Searching (nothing confirmed): every frame, the first lock is what matters. Otherwise the
+        # look for further targets runs at DISCOVERY_PERIOD_S (or when enough detections wait).
+        searching = not any(tr.confirmed_t_s is not None for tr in self._tracks.values())
+        period = 0.0 if searching or self._backlog else DISCOVERY_PERIOD_S
+        if t_c - self._last_fold_t_s < period and self._pending_n < MAX_PENDING:
             return
         self._last_fold_t_s = t_c
+        pts: list[Vec3] = []
+        ts: list[float] = []
+        while (pending and len(pts) + len(pending[0][1]) <= MAX_FOLD) or (pending and not pts):
+            t_f, p_f = pending.popleft()
+            self._pending_n -= len(p_f)
+            pts.extend(p_f)
+            ts.extend([t_f] * len(p_f))
         cand = self._cand
-        if self._pending_p:
-            p, t = np.array(self._pending_p), np.array(self._pending_t)
-            self._pending_p.clear()
-            self._pending_t.clear()
-        else:
-            p, t = np.zeros((0, 3)), np.zeros(0)
-        # Late frames can arrive out of order: the window is by capture time against the newest.
-        self._n["dropped_candidates"] += cand.fold(p, t, self._newest_cand_t_s - cfg.init_window_s)
+        p = np.array(pts, dtype=np.float64).reshape(-1, 3)
+        self._n["dropped_candidates"] += cand.fold(p, np.array(ts, dtype=np.float64), before)
         since = self._cand_since_t_s
         if since is None or t_c - since < cfg.init_window_s:
             return  # the window is not full yet: a lone early cluster might be an outlier pair
         h = cfg.kde_bandwidth_m
         r_cluster = CLUSTER_RADIUS_BANDWIDTHS * h
-        spawned = 0
-        while (
-            len(self._tracks) < cfg.max_tracks
-            and cand.count >= cfg.init_min_points
-            and spawned < MAX_SPAWNS_PER_FOLD
-        ):
+        examined = 0
+        self._backlog = False
+        while len(self._tracks) < cfg.max_tracks and cand.count >= cfg.init_min_points:
+            if examined == MAX_CLUSTERS_PER_FOLD:
+                self._backlog = True  # more dense clusters may wait: the next frame goes on
+                return
             best = cand.densest()
             if len(cand.within(best, r_cluster)) < cfg.init_min_points:
                 return  # the densest cluster is too thin; so is every other
+            examined += 1
             # Mean shift over the neighbourhood only: beyond 4 bandwidths a kernel weighs < 4e-4.
             mode = _mean_shift(cand.world(cand.within(best, 4.0 * h)), cand.world(best), h)
             live = cand.live()
@@ -1147,7 +1173,6 @@ class TargetTracker:
             if any(math.dist(tr.p, m) <= r_cluster for tr in self._tracks.values()):
                 continue  # an existing track's own overflow, not a new target
             self._spawn(t_c, m, cluster, cluster_t, cam_world)
-            spawned += 1
 
     def _spawn(
         self, t_c: float, mode: Vec3, cluster: FloatArray, cluster_t: FloatArray, cam_world: Vec3
@@ -1167,6 +1192,7 @@ class TargetTracker:
             tr.confirmed_t_s = t_c
             self._ever_found = True
         self._tracks[tr.track_id] = tr
+        self._sel_dirty = True
         self._next_expiry_t_s = min(self._next_expiry_t_s, tr.last_hit_t_s + cfg.confirm_timeout_s)
 
     # --- internals: time, reset, selection, outputs ------------------------------------------------
@@ -1175,7 +1201,7 @@ class TargetTracker:
         """The odometry-rate checks, O(1) unless something is due: stale odometry, confirm timeouts."""
         cfg = self.cfg
         last = self._last_odom
-        if (self._tracks or self._cand.count or self._pending_p) and (
+        if (self._tracks or self._cand.count or self._pending_n) and (
             last is None or t_s - last.t_s > cfg.odometry_timeout_s
         ):
             self._drop_all(ResetReason.ODOMETRY_STALE)
@@ -1212,6 +1238,7 @@ class TargetTracker:
 
     def _drop(self, track_id: int, reason: ResetReason) -> None:
         dropped = self._tracks.pop(track_id)
+        self._sel_dirty = True
         self._resets[reason.value] += 1
         self._last_reset_reason = reason.value
         if self._operator_id == track_id:
@@ -1226,11 +1253,12 @@ class TargetTracker:
         for tid in list(self._tracks):
             self._drop(tid, reason)
         self._cand.clear()
-        self._pending_t.clear()
-        self._pending_p.clear()
+        self._pending.clear()
+        self._pending_n = 0
         self._cand_since_t_s = None
         self._newest_cand_t_s = -math.inf
         self._last_fold_t_s = -math.inf
+        self._backlog = False  # the last fold stopped at MAX_CLUSTERS_PER_FOLD
         self._next_expiry_t_s = math.inf
         # Everything is forgotten (operator reset, or the odometry's world frame went unusable):
         # a remembered spot to re-acquire means nothing any more.
@@ -1240,6 +1268,7 @@ class TargetTracker:
     def _reselect(self) -> None:
         """Decide the followed track; runs when tracks, choices or (at the camera rate) the view change."""
         self._sel = self._choose()
+        self._sel_dirty = False
 
     def _choose(self) -> _Track | None:
         if self._operator_id is not None and self._operator_id in self._tracks:
