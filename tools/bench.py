@@ -15,6 +15,8 @@ tools/bench.py tracking [--json] [--seconds S] [--update M] [--scenario all|thes
     (mission_us). Scenarios (TRACKING_SCENARIOS): `thesis` (the outliers fall anywhere, as the
     thesis's blob detector's did: the floors' setting, printed at the top level), `distractors`
     (they repeat at fixed spots) and `all_tracked` (each repeating one is tracked too).
+    --baseline REF [--pairs N]: REF's tracker (git show REF:flightd/tracking/core.py) and this one,
+    alternately in one process, medians of both and of the per-pair ratios.
 tools/bench.py loop [...]      the 200 Hz control-loop period benchmark (tools/bench_loop.py)
 tools/bench.py link [...]      MAVLink loopback throughput (tools/bench_link.py)
 """
@@ -22,6 +24,7 @@ tools/bench.py link [...]      MAVLink loopback throughput (tools/bench_link.py)
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import runpy
 import statistics
@@ -102,7 +105,7 @@ def perception(args: argparse.Namespace) -> dict[str, Any]:
                 bench_detectors.yolo_like_model(path, (size, size))
                 det = YoloDetector(YoloConfig(model_path=str(path)))
                 out[f"onnx_model_{size}"] = "YOLOv8n-shaped stand-in (random weights)"
-            out[f"onnx_ms_{size}"] = median_ms(lambda d=det: d.find(frame), max(5, args.repeats // 4))
+            out[f"onnx_ms_{size}"] = median_ms(functools.partial(det.find, frame), max(5, args.repeats // 4))
 
     if model.exists():  # the shipped model at its own (static) input size
         det = YoloDetector(YoloConfig(model_path=str(model)))
@@ -142,7 +145,10 @@ TRACKING_SCENARIOS = {
 }
 
 
-def tracking_run(scenario: str, seconds: float, update: str | None, seed: int) -> dict[str, Any]:
+def tracking_run(
+    scenario: str, seconds: float, update: str | None, seed: int, core: Any = None
+) -> dict[str, Any]:
+    """One scenario; `core` is the module with TargetTracker and TrackerConfig (default: this tree's)."""
     import math
 
     import numpy as np
@@ -153,7 +159,10 @@ def tracking_run(scenario: str, seconds: float, update: str | None, seed: int) -
     from flightd.mission.core import MissionCommand, MissionCommandKind, MissionConfig
     from flightd.msgs import Detections3D, Odometry, TargetPoint, WallPlane
     from flightd.perception.extrinsics import RigExtrinsics, apply_T, inv_T
-    from flightd.tracking.core import TargetTracker, TrackerConfig
+
+    if core is None:
+        import flightd.tracking.core as core
+    TargetTracker, TrackerConfig = core.TargetTracker, core.TrackerConfig
 
     rng = np.random.default_rng(seed)
     rig = RigExtrinsics()
@@ -222,12 +231,62 @@ def tracking_run(scenario: str, seconds: float, update: str | None, seed: int) -
     }
 
 
+def tracker_core_at(ref: str) -> Any:
+    """flightd/tracking/core.py as it was at git `ref`, imported as a module of its own."""
+    import importlib.util
+    import subprocess
+
+    src = subprocess.run(
+        ["git", "-C", str(ROOT), "show", f"{ref}:flightd/tracking/core.py"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    path = Path(tempfile.mkdtemp(prefix="bench-baseline-")) / "tracking_core_baseline.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("tracking_core_baseline", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+TRACKING_FIGURES = ("odom_us", "detect_us", "detect_mean_us", "max_call_us")
+
+
 def tracking(args: argparse.Namespace) -> dict[str, Any]:
-    """The floor scenario's figures at the top level (thesis), every scenario under `scenarios`."""
+    """The floor scenario's figures at the top level (thesis), every scenario under `scenarios`.
+    With --baseline REF each scenario runs REF's tracker and this one alternately, `--pairs` times,
+    and reports both medians and the median of the per-pair ratios (side by side in one process)."""
+    from tqdm import tqdm
+
     names = list(TRACKING_SCENARIOS) if args.scenario == "all" else [args.scenario]
-    runs = {name: tracking_run(name, args.seconds, args.update, args.seed) for name in names}
-    head = runs.get("thesis", runs[names[0]])
-    return {"scenario": "thesis" if "thesis" in runs else names[0], **head, "scenarios": runs}
+    if not args.baseline:
+        runs = {
+            name: tracking_run(name, args.seconds, args.update, args.seed)
+            for name in tqdm(names, disable=args.json)
+        }
+        head = runs.get("thesis", runs[names[0]])
+        return {"scenario": "thesis" if "thesis" in runs else names[0], **head, "scenarios": runs}
+    base = tracker_core_at(args.baseline)
+    out: dict[str, Any] = {"baseline": args.baseline, "pairs": args.pairs, "scenarios": {}}
+    for name in tqdm(names, disable=args.json):
+        pairs = [
+            (
+                tracking_run(name, args.seconds, args.update, args.seed, base),
+                tracking_run(name, args.seconds, args.update, args.seed),
+            )
+            for _ in range(args.pairs)
+        ]
+        out["scenarios"][name] = {
+            "baseline": {k: round(statistics.median(b[k] for b, _ in pairs), 1) for k in TRACKING_FIGURES},
+            "current": {k: round(statistics.median(c[k] for _, c in pairs), 1) for k in TRACKING_FIGURES},
+            "ratio": {
+                k: round(statistics.median(b[k] / c[k] for b, c in pairs), 1) for k in TRACKING_FIGURES
+            },
+        }
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -243,6 +302,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--scenario", default="all", choices=("all", *TRACKING_SCENARIOS), help="tracking: detection stream"
     )
+    ap.add_argument(
+        "--baseline", default=None, help="tracking: also time the tracker of this git ref, side by side"
+    )
+    ap.add_argument("--pairs", type=int, default=3, help="tracking --baseline: alternating runs per scenario")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--model", default=None, help="ONNX detector to time (default: the shipped model)")
