@@ -35,6 +35,7 @@ positives (thesis 89.7 / 81.8 / 46.2 / 20.9 / 52.8 %), 9.2 outliers per true det
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -481,10 +482,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.masked:
         cfg = masked_config(cfg)
     scene = Scene(cfg, seed=args.seed)
-    detectors = make_detectors(args.detector, args.model, args.onnx_conf)
-    results = evaluate(
-        scene, detectors, args.frames, args.seed, args.scenarios, args.masked, progress=not args.no_progress
-    )
+    # With JSON on stdout, what the modules print on the way (a detector's log line) goes to stderr.
+    with contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext():
+        detectors = make_detectors(args.detector, args.model, args.onnx_conf)
+        results = evaluate(
+            scene,
+            detectors,
+            args.frames,
+            args.seed,
+            args.scenarios,
+            args.masked,
+            progress=not args.no_progress,
+        )
     meta = {
         "frames_per_scenario": args.frames,
         "seed": args.seed,
