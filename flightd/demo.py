@@ -18,6 +18,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +44,14 @@ FAR_BAND_M = (2.5, 3.5)  # and "at 3 m"
 ON_TARGET_M = 0.1  # an estimate this close to the true hole is following it (else: a distractor)
 
 
-async def one_run(seed: int, speed: float, scenario: str | None, profile: str, quiet: bool) -> dict[str, Any]:
+async def one_run(
+    seed: int,
+    speed: float,
+    scenario: str | None,
+    profile: str,
+    quiet: bool,
+    overrides: Sequence[str] = (),
+) -> dict[str, Any]:
     ports = SitlPorts.pick()
     tmp = tempfile.mkdtemp(prefix="flightd-demo-")
     truth_path = str(Path(tmp) / "truth.jsonl")
@@ -54,12 +62,15 @@ async def one_run(seed: int, speed: float, scenario: str | None, profile: str, q
     sensor_port = sim.find("sim ready")[0]["sensor_port"]
     gcs = GcsObserver(ports.gcs)
     await gcs.start()
-    daemon = await start_daemon(ports, profile=profile, overrides=(f"sensors.sim_port={sensor_port}",))
+    daemon = await start_daemon(
+        ports, profile=profile, overrides=(f"sensors.sim_port={sensor_port}", *overrides)
+    )
     result: dict[str, Any] = {
         "seed": seed,
         "speed": speed,
         "scenario": scenario or "built-in",
         "profile": profile,
+        "overrides": list(overrides),
     }
     reason = ""
     try:
@@ -238,13 +249,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed", type=float, default=1.0, help="simulation speed-up (2 = twice real time)")
     ap.add_argument("--json", action="store_true", help="one JSON object per run on stdout")
     ap.add_argument("--plot", metavar="FILE.png")
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="profile override for the daemon, e.g. perception.detector.type=yolo (repeatable)",
+    )
     args = ap.parse_args(argv)
     if args.runs < 1 or not args.speed > 0:
         ap.error("--runs must be >= 1 and --speed > 0")
 
     results: list[dict[str, Any]] = []
     for k in range(args.runs):
-        res = asyncio.run(one_run(args.seed + k, args.speed, args.scenario, args.profile, quiet=args.json))
+        res = asyncio.run(
+            one_run(args.seed + k, args.speed, args.scenario, args.profile, args.json, args.overrides)
+        )
         results.append(res)
         if args.json:
             print(json.dumps({k: v for k, v in res.items() if k != "mission_timeline"}), flush=True)
