@@ -41,7 +41,9 @@ MISSION_EVENTS = (
 )
 NEAR_M = 1.0  # tracker error "within 1 m" of the camera
 FAR_BAND_M = (2.5, 3.5)  # and "at 3 m"
-ON_TARGET_M = 0.1  # an estimate this close to the true hole is following it (else: a distractor)
+# An estimate this close to the true hole is following it, else a distractor: look-alikes lie >= 6.5 cm
+# from the hole centre (>= 5 cm from its 3 cm block), the tracker errs by 1-2 cm.
+ON_TARGET_M = 0.05
 
 
 async def one_run(

@@ -42,7 +42,7 @@ cluster of at least `init_min_points` (counted around the densest point first, t
 mode) starts a tentative track; repeated for several targets. Each point's density is kept up to
 date as points come and go (O(c M) for c of them, never the O(M^2) pass). New points are folded in
 with every frame while no track is confirmed (or dense clusters wait: at most MAX_CLUSTERS_PER_FOLD
-are examined per call), then every DISCOVERY_PERIOD_S (0.5 s: one fold of several frames costs the
+are examined per call), then every DISCOVERY_PERIOD_S (0.2 s: one fold of several frames costs the
 numpy calls of one), and not while max_tracks are live.
 
 Gating (thesis 3.1.3 and its outlook). Per track and detection, a normalised distance g <= 1 passes:
@@ -115,7 +115,7 @@ MAX_CANDIDATES = 512
 # looked for this often (or when MAX_PENDING detections wait): the numpy calls of one fold cost as
 # much for 8 points as for 40, so folding several frames at once keeps detection batches cheap. While
 # nothing is confirmed it runs every frame: the first lock is not delayed.
-DISCOVERY_PERIOD_S = 0.5
+DISCOVERY_PERIOD_S = 0.2
 MAX_PENDING = 64
 # Points folded in one call (whole frames): bounds the call when many waited (tracks were full).
 MAX_FOLD = 96
@@ -1292,6 +1292,10 @@ class TargetTracker:
             auto = self._tracks.get(self._auto_id) if self._auto_id is not None else None
             if auto is not None and auto.confirmed_t_s is None:
                 auto = None
+            if auto is None and self._backlog:
+                # Dense clusters still wait for their tracks: choosing now could take a look-alike
+                # only because the target's track is not born yet, and the aim then keeps it.
+                return None
             pose = self._poses.at(self._t_s)
             if pose is not None and self._cam is not None:
                 ax, ay, az = self._aim
