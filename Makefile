@@ -19,6 +19,7 @@ demo: $(BIN)/.installed
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check flightd tests tools
+	$(BIN)/ruff format --check flightd tests tools
 
 test: lint
 	$(BIN)/pytest -q -p no:cacheprovider

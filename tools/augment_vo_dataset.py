@@ -39,30 +39,57 @@ from flightd.vo.dataset import (
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("scene_root", type=Path, help="7-Scenes layout scene root (TrainSplit.txt, TestSplit.txt, seq-NN)")
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "scene_root", type=Path, help="7-Scenes layout scene root (TrainSplit.txt, TestSplit.txt, seq-NN)"
+    )
     ap.add_argument("--method", choices=("mbda", "sliding", "both"), default="both")
     ap.add_argument("--out", type=Path, default=Path("index.jsonl"), help="index file to write (JSON lines)")
-    ap.add_argument("--materialise", type=Path, default=None, metavar="OUT_DIR", help="also copy samples into a new scene root")
+    ap.add_argument(
+        "--materialise",
+        type=Path,
+        default=None,
+        metavar="OUT_DIR",
+        help="also copy samples into a new scene root",
+    )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--split", choices=("train", "test", "all"), default="train", help="which sequences to augment")
-    ap.add_argument("--fps", type=float, default=30.0, help="frame rate the samples are played at (7-Scenes: 30)")
-    ap.add_argument("--include-original", action="store_true", help="also list each whole sequence as a sample")
+    ap.add_argument(
+        "--split", choices=("train", "test", "all"), default="train", help="which sequences to augment"
+    )
+    ap.add_argument(
+        "--fps", type=float, default=30.0, help="frame rate the samples are played at (7-Scenes: 30)"
+    )
+    ap.add_argument(
+        "--include-original", action="store_true", help="also list each whole sequence as a sample"
+    )
     g = ap.add_argument_group("MbDA")
     g.add_argument("--rounds", type=int, default=5, help="sub-sequences per sequence")
     g.add_argument("--min-len", type=int, default=100, help="sequences this short are left unchanged")
     g.add_argument("--delete-min", type=int, default=5, help="min frames deleted per round")
     g.add_argument("--delete-max", type=int, default=50, help="max frames deleted per round")
     g.add_argument("--run-max", type=int, default=1, help="deleted frames come in runs of 1..run-max")
-    g.add_argument("--cumulative", action="store_true", help="each round deletes from the previous round's result")
+    g.add_argument(
+        "--cumulative", action="store_true", help="each round deletes from the previous round's result"
+    )
     g = ap.add_argument_group("sliding windows")
     g.add_argument("--start", type=int, default=0, help="first frame a window may use")
-    g.add_argument("--end", type=int, default=None, help="window end bound (exclusive); negative counts from the end; default all")
+    g.add_argument(
+        "--end",
+        type=int,
+        default=None,
+        help="window end bound (exclusive); negative counts from the end; default all",
+    )
     g.add_argument("--window-min", type=int, default=32)
     g.add_argument("--window-max", type=int, default=64)
     g.add_argument("--stride", type=int, default=16)
-    g.add_argument("--per-window-size", action="store_true", help="draw each window's size (default: one per sequence)")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing materialised scene's frames")
+    g.add_argument(
+        "--per-window-size", action="store_true", help="draw each window's size (default: one per sequence)"
+    )
+    ap.add_argument(
+        "--overwrite", action="store_true", help="replace an existing materialised scene's frames"
+    )
     ap.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     return ap.parse_args(argv)
@@ -130,13 +157,26 @@ def main(argv: list[str] | None = None) -> int:
     materialised = 0
     if args.materialise is not None:
         out_root: Path = args.materialise
-        bar = None if tqdm is None or args.no_progress else tqdm(total=len(samples), unit="sample", file=sys.stderr)
+        bar = (
+            None
+            if tqdm is None or args.no_progress
+            else tqdm(total=len(samples), unit="sample", file=sys.stderr)
+        )
         sources = []
         train_numbers = []
         for k, s in enumerate(samples, 1):
-            materialise_sequence(sequences[s.sequence], s.indices, out_root / seq_dir_name(k), overwrite=args.overwrite)
+            materialise_sequence(
+                sequences[s.sequence], s.indices, out_root / seq_dir_name(k), overwrite=args.overwrite
+            )
             train_numbers.append(k)
-            sources.append({"sequence": seq_dir_name(k), "source": str(s.sequence), "method": s.method, "indices": s.indices.tolist()})
+            sources.append(
+                {
+                    "sequence": seq_dir_name(k),
+                    "source": str(s.sequence),
+                    "method": s.method,
+                    "indices": s.indices.tolist(),
+                }
+            )
             if bar is not None:
                 bar.update(1)
         test_numbers = []
@@ -144,9 +184,18 @@ def main(argv: list[str] | None = None) -> int:
             # Keep the scene's own test sequences, unchanged, so the materialised root is complete.
             for j, d in enumerate(splits["test"], len(samples) + 1):
                 src = read_sequence(d)
-                materialise_sequence(src, range(len(src)), out_root / seq_dir_name(j), overwrite=args.overwrite)
+                materialise_sequence(
+                    src, range(len(src)), out_root / seq_dir_name(j), overwrite=args.overwrite
+                )
                 test_numbers.append(j)
-                sources.append({"sequence": seq_dir_name(j), "source": str(d), "method": "test", "indices": list(range(len(src)))})
+                sources.append(
+                    {
+                        "sequence": seq_dir_name(j),
+                        "source": str(d),
+                        "method": "test",
+                        "indices": list(range(len(src))),
+                    }
+                )
         if bar is not None:
             bar.close()
         write_splits(out_root, train_numbers, test_numbers)
@@ -181,13 +230,19 @@ def main(argv: list[str] | None = None) -> int:
     if materialised:
         print(f"  materialised {materialised} sequences under {args.materialise}")
     if summary["sequences_too_short_for_mbda"]:
-        print(f"  {summary['sequences_too_short_for_mbda']} sequences <= {args.min_len} frames left unchanged by MbDA")
+        print(
+            f"  {summary['sequences_too_short_for_mbda']} sequences <= {args.min_len} frames left unchanged by MbDA"
+        )
     if summary["sequences_shorter_than_window"]:
-        print(f"  {summary['sequences_shorter_than_window']} sequences shorter than {args.window_min} frames gave no window")
+        print(
+            f"  {summary['sequences_shorter_than_window']} sequences shorter than {args.window_min} frames gave no window"
+        )
     if summary["ignored_files"]:
         print(f"  {summary['ignored_files']} non-frame files in the sequence directories were ignored")
     print(f"  mean speed per sample at {args.fps:g} fps:")
-    print(f"  {'method':<9} {'n':>5} {'frames':>11} {'min m/s':>8} {'med m/s':>8} {'max m/s':>8} {'min deg/s':>9} {'med deg/s':>9} {'max deg/s':>9}")
+    print(
+        f"  {'method':<9} {'n':>5} {'frames':>11} {'min m/s':>8} {'med m/s':>8} {'max m/s':>8} {'min deg/s':>9} {'med deg/s':>9} {'max deg/s':>9}"
+    )
     for r in table:
         print(
             f"  {r['method']:<9} {r['n_samples']:>5} {r['frames_min']:>5}-{r['frames_max']:<5} "

@@ -30,8 +30,12 @@ if str(REPO) not in sys.path:
 
 def _stats(ms: list[float]) -> dict[str, float]:
     a = np.asarray(ms)
-    return {"median_ms": round(float(np.median(a)), 3), "p90_ms": round(float(np.percentile(a, 90)), 3),
-            "mean_ms": round(float(a.mean()), 3), "n": len(ms)}
+    return {
+        "median_ms": round(float(np.median(a)), 3),
+        "p90_ms": round(float(np.percentile(a, 90)), 3),
+        "mean_ms": round(float(a.mean()), 3),
+        "n": len(ms),
+    }
 
 
 def bench(n_frames: int = 60, *, seed: int = 0, estimators: tuple[str, ...] | None = None) -> dict[str, Any]:
@@ -55,7 +59,12 @@ def bench(n_frames: int = 60, *, seed: int = 0, estimators: tuple[str, ...] | No
     for k, T in enumerate(poses):
         c, d = scene.render(T, intr, depth_noise=noise, noise_key=k)
         frames.append(RgbdFrame(k, c, d, T.copy()))
-    out: dict[str, Any] = {"resolution": [intr.width, intr.height], "frames": n_frames, "missing": [], "missing_reasons": {}}
+    out: dict[str, Any] = {
+        "resolution": [intr.width, intr.height],
+        "frames": n_frames,
+        "missing": [],
+        "missing_reasons": {},
+    }
     classical_results = []
     for name in names:
         if name == "ukf":
@@ -100,7 +109,9 @@ def bench(n_frames: int = 60, *, seed: int = 0, estimators: tuple[str, ...] | No
             ms.append((time.perf_counter() - t0) * 1e3)
         out["ukf"] = _stats(ms)
         if out.get("classical"):
-            out["classical+ukf"] = {"median_ms": round(out["classical"]["median_ms"] + out["ukf"]["median_ms"], 3)}
+            out["classical+ukf"] = {
+                "median_ms": round(out["classical"]["median_ms"] + out["ukf"]["median_ms"], 3)
+            }
     return out
 
 
@@ -116,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(res))
         return 0
-    print(f"{'estimator':16s} {'median ms':>10s} {'p90 ms':>8s} {'mean ms':>8s}   ({res['resolution'][0]}x{res['resolution'][1]}, 1 core)")
+    print(
+        f"{'estimator':16s} {'median ms':>10s} {'p90 ms':>8s} {'mean ms':>8s}   ({res['resolution'][0]}x{res['resolution'][1]}, 1 core)"
+    )
     for name, row in res.items():
         if not isinstance(row, dict) or name == "missing_reasons":
             continue

@@ -31,7 +31,9 @@ if str(REPO) not in sys.path:
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--quick", action="store_true", help="2 x 40 frames and a 1 m square (~1 min)")
     ap.add_argument("--sequences", type=int, help="held-out sequences (default 4)")
     ap.add_argument("--frames", type=int, help="frames per sequence (default 200)")
@@ -39,7 +41,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--side-m", type=float, help="side of the flown square, m (default 2)")
     ap.add_argument("--no-flight", action="store_true", help="skip the path-following flight")
     ap.add_argument("--estimators", help="comma-separated subset of classical,learned,learned_no_aug,ukf")
-    ap.add_argument("--out", type=Path, default=Path("out/vo"), help="output folder for the PNG (default out/vo)")
+    ap.add_argument(
+        "--out", type=Path, default=Path("out/vo"), help="output folder for the PNG (default out/vo)"
+    )
     ap.add_argument("--no-plot", action="store_true", help="do not write the PNG")
     ap.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
     return ap.parse_args(argv)
@@ -48,7 +52,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def print_table(res: dict[str, Any], file: Any) -> None:
     from flightd.vo.evaluate import ALL_ESTIMATORS, PAPER_FLOORS_DEG
 
-    print(f"{'estimator':16s} {'roll°':>9s} {'pitch°':>9s} {'yaw°':>9s} {'max°':>8s} {'t mm':>7s} {'ms/frame':>9s} {'fail':>5s}", file=file)
+    print(
+        f"{'estimator':16s} {'roll°':>9s} {'pitch°':>9s} {'yaw°':>9s} {'max°':>8s} {'t mm':>7s} {'ms/frame':>9s} {'fail':>5s}",
+        file=file,
+    )
 
     def fmt(x: float | None, w: int, nd: int = 4) -> str:
         return f"{'-':>{w}s}" if x is None else f"{x:{w}.{nd}f}"

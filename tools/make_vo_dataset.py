@@ -42,15 +42,21 @@ def intrinsics_for(width: int, height: int) -> Intrinsics:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("out_root", type=Path, help="scene root to create (seq-NN directories and split files)")
     ap.add_argument("--sequences", type=int, default=4, help="number of sequences (default 4)")
     ap.add_argument("--frames", type=int, default=300, help="frames per sequence (default 300)")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
-    ap.add_argument("--fps", type=float, default=30.0, help="camera rate; sets the motion per frame (default 30)")
+    ap.add_argument(
+        "--fps", type=float, default=30.0, help="camera rate; sets the motion per frame (default 30)"
+    )
     ap.add_argument("--seed", type=int, default=0, help="seed of the room and of every trajectory")
-    ap.add_argument("--test-fraction", type=float, default=0.25, help="fraction of sequences in TestSplit.txt")
+    ap.add_argument(
+        "--test-fraction", type=float, default=0.25, help="fraction of sequences in TestSplit.txt"
+    )
     ap.add_argument("--room", type=str, default="8,6,3", help="room size Lx,Ly,H in metres (default 8,6,3)")
     ap.add_argument("--crates", type=int, default=2, help="obstacle crates on the floor")
     ap.add_argument("--pillars", type=int, default=1, help="floor-to-ceiling pillars")
@@ -58,8 +64,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--speed-range", type=str, default="0.2,1.2", help="min,max speed in m/s")
     ap.add_argument("--yaw-rate-max", type=float, default=0.6, help="max |yaw rate| in rad/s")
     ap.add_argument("--margin", type=float, default=0.5, help="clearance from walls and obstacles in m")
-    ap.add_argument("--depth-noise-mm", type=float, default=0.0, help="depth noise sigma at 1 m (grows with z^2)")
-    ap.add_argument("--invalid-fraction", type=float, default=0.0, help="fraction of depth pixels dropped (65535)")
+    ap.add_argument(
+        "--depth-noise-mm", type=float, default=0.0, help="depth noise sigma at 1 m (grows with z^2)"
+    )
+    ap.add_argument(
+        "--invalid-fraction", type=float, default=0.0, help="fraction of depth pixels dropped (65535)"
+    )
     ap.add_argument("--overwrite", action="store_true", help="replace frames of existing sequences")
     ap.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -112,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     test_numbers = set((rng.permutation(n_seq)[:n_test] + 1).tolist())
     noise = None
     if args.depth_noise_mm > 0 or args.invalid_fraction > 0:
-        noise = DepthNoise(seed=args.seed, sigma_mm_at_1m=args.depth_noise_mm, invalid_fraction=args.invalid_fraction)
+        noise = DepthNoise(
+            seed=args.seed, sigma_mm_at_1m=args.depth_noise_mm, invalid_fraction=args.invalid_fraction
+        )
 
     trajectories = {
         # One generator per sequence: sequence k does not depend on the others' lengths.
@@ -128,7 +140,11 @@ def main(argv: list[str] | None = None) -> int:
         for k in range(1, n_seq + 1)
     }
 
-    bar = None if tqdm is None or args.no_progress else tqdm(total=n_seq * args.frames, unit="frame", file=sys.stderr)
+    bar = (
+        None
+        if tqdm is None or args.no_progress
+        else tqdm(total=n_seq * args.frames, unit="frame", file=sys.stderr)
+    )
     render_s = [0.0]
 
     def timed(frames: Iterator[RgbdFrame]) -> Iterator[RgbdFrame]:

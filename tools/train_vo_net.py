@@ -108,21 +108,36 @@ def _room(room_seed: int) -> synth.RoomScene:
     # room size and clutter vary with the seed too (6 fixed-size rooms were memorised in a pilot)
     rr = np.random.default_rng([room_seed, 99])
     size_m = (float(rr.uniform(5.0, 10.0)), float(rr.uniform(4.0, 8.0)), float(rr.uniform(2.6, 3.6)))
-    return synth.RoomScene(room_seed, size_m, n_crates=int(rr.integers(0, 5)), n_pillars=int(rr.integers(0, 3)))
+    return synth.RoomScene(
+        room_seed, size_m, n_crates=int(rr.integers(0, 5)), n_pillars=int(rr.integers(0, 3))
+    )
 
 
 def _render_seq(
-    scene: synth.RoomScene, noise_seed: int, n_frames: int, fps: float, intr: Intrinsics, rng: np.random.Generator
+    scene: synth.RoomScene,
+    noise_seed: int,
+    n_frames: int,
+    fps: float,
+    intr: Intrinsics,
+    rng: np.random.Generator,
 ) -> list[RgbdFrame]:
     poses = synth.random_trajectory(rng, n_frames, fps, scene=scene)
     gain = float(rng.uniform(0.7, 1.3))  # exposure differs between flights
-    noise = synth.DepthNoise(seed=noise_seed, sigma_mm_at_1m=DEPTH_SIGMA_MM_AT_1M, invalid_fraction=DEPTH_DROPOUT)
+    noise = synth.DepthNoise(
+        seed=noise_seed, sigma_mm_at_1m=DEPTH_SIGMA_MM_AT_1M, invalid_fraction=DEPTH_DROPOUT
+    )
     return list(synth.render_sequence(scene, poses, intr, gain=gain, depth_noise=noise))
 
 
 def render_set(
-    room_seeds: list[int], seqs_per_room: int, n_frames: int, fps: float, intr: Intrinsics, traj_seed: int,
-    cache: Path | None, keep_frames: bool = False,
+    room_seeds: list[int],
+    seqs_per_room: int,
+    n_frames: int,
+    fps: float,
+    intr: Intrinsics,
+    traj_seed: int,
+    cache: Path | None,
+    keep_frames: bool = False,
 ) -> RenderedSet:
     """Render `seqs_per_room` flights in each room (deterministic from the arguments) and encode them.
 
@@ -142,7 +157,9 @@ def render_set(
     for seed in tqdm(room_seeds, desc="render", leave=False):
         scene = _room(seed)
         for r in range(seqs_per_room):
-            frames = _render_seq(scene, seed * 100 + r, n_frames, fps, intr, np.random.default_rng([traj_seed, k]))
+            frames = _render_seq(
+                scene, seed * 100 + r, n_frames, fps, intr, np.random.default_rng([traj_seed, k])
+            )
             for j, f in enumerate(frames):
                 x[k, j] = preprocess_frame(f.color, f.depth_mm, spec)
                 poses[k, j] = f.T_world_cam
@@ -181,8 +198,13 @@ def build_samples(
             continue
         # cumulative rounds of deleted runs of 1-3 frames: ever faster copies, gaps of 1 to ~4 frames
         masked = augment.mbda(
-            n_frames, rng, min_len=MBDA_MIN_LEN, delete_range=MBDA_DELETE, rounds=MBDA_ROUNDS,
-            run_length_range=(1, 3), cumulative=True,
+            n_frames,
+            rng,
+            min_len=MBDA_MIN_LEN,
+            delete_range=MBDA_DELETE,
+            rounds=MBDA_ROUNDS,
+            run_length_range=(1, 3),
+            cumulative=True,
         )
         for base in [np.arange(n_frames), *masked]:
             wins = augment.sliding_windows(
@@ -275,7 +297,9 @@ def train(args: argparse.Namespace, data: RenderedSet) -> tuple[VoNet, dict[str,
                 "lr": lr_at(step, args.steps, args.lr),
             }
             hist.append(rec)
-            bar.set_postfix(loss=f"{rec['loss']:.4f}", t_cm=f"{rec['t_err_cm']:.2f}", r_deg=f"{rec['rot_err_deg']:.2f}")
+            bar.set_postfix(
+                loss=f"{rec['loss']:.4f}", t_cm=f"{rec['t_err_cm']:.2f}", r_deg=f"{rec['rot_err_deg']:.2f}"
+            )
             run_l = run_t = run_q = 0.0
     wall_s = time.perf_counter() - t0
     epochs = args.steps * args.batch / n_samples
@@ -345,7 +369,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-seqs", type=int, default=3)
     ap.add_argument("--frames", type=int, default=30, help="frames per training sequence")
     ap.add_argument(
-        "--flip-reverse", type=int, default=1, help="1: random mirror and time reversal of samples (both arms)"
+        "--flip-reverse",
+        type=int,
+        default=1,
+        help="1: random mirror and time reversal of samples (both arms)",
     )
     ap.add_argument("--val-frames", type=int, default=120)
     ap.add_argument("--fps", type=float, default=30.0)
@@ -365,14 +392,27 @@ def main(argv: list[str] | None = None) -> int:
     tag = f"seed{args.data_seed}_w{args.render_width}_fps{args.fps:g}"
     t_r = time.perf_counter()
     train_set = render_set(
-        [1000 + i for i in range(args.train_rooms)], args.seqs_per_room, args.frames, args.fps, intr,
-        args.data_seed, args.cache_dir / f"train_{tag}_{args.train_rooms}x{args.seqs_per_room}x{args.frames}.npz",
+        [1000 + i for i in range(args.train_rooms)],
+        args.seqs_per_room,
+        args.frames,
+        args.fps,
+        intr,
+        args.data_seed,
+        args.cache_dir / f"train_{tag}_{args.train_rooms}x{args.seqs_per_room}x{args.frames}.npz",
     )
     val_set = render_set(
-        [9000 + i for i in range(args.val_seqs)], 1, args.val_frames, args.fps, intr, args.data_seed + 77,
-        None, keep_frames=True,
+        [9000 + i for i in range(args.val_seqs)],
+        1,
+        args.val_frames,
+        args.fps,
+        intr,
+        args.data_seed + 77,
+        None,
+        keep_frames=True,
     )
-    print(f"data: train {train_set.x.shape[:2]}, val {val_set.x.shape[:2]} ({time.perf_counter() - t_r:.0f} s)")
+    print(
+        f"data: train {train_set.x.shape[:2]}, val {val_set.x.shape[:2]} ({time.perf_counter() - t_r:.0f} s)"
+    )
 
     model, info = train(args, train_set)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -161,9 +161,7 @@ class LSTMStep(nn.Module):
         with torch.no_grad():  # forget-gate bias 1: remember by default early in training
             self.gates.bias[hidden : 2 * hidden].fill_(1.0)
 
-    def forward(
-        self, x: torch.Tensor, h: torch.Tensor, c: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, h: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         g = self.gates(torch.cat([x, h], dim=1))
         i, f, gg, o = g.split(self.hidden, dim=1)
         c2 = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(gg)

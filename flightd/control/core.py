@@ -225,7 +225,9 @@ class ControlCore:
             ref = self.runner.update(t_s, fresh.p_ned_m, dt)
             if ref.mission and self.mission is None:
                 ref = replace(
-                    ref, mission=False, failed="plan has a mission step but no mission controller (perception off)"
+                    ref,
+                    mission=False,
+                    failed="plan has a mission step but no mission controller (perception off)",
                 )
             if ref.mission:
                 sp, mission_out = self._mission_step(t_s, fresh, link_ok, world)
@@ -285,12 +287,23 @@ class ControlCore:
             self._mission_cmds.insert(0, MissionCommand(MissionCommandKind.ENGAGE, source="plan"))
         last = self._last_mission_out
         period_s = 1.0 / self.mission.cfg.rate_hz
-        if last is not None and not self._mission_cmds and 0.0 <= fresh.t_s - last.setpoint.t_s < period_s * 0.999:
+        if (
+            last is not None
+            and not self._mission_cmds
+            and 0.0 <= fresh.t_s - last.setpoint.t_s < period_s * 0.999
+        ):
             return replace(last.setpoint, t_s=t_s), None
         w = world or MissionWorld(None, 0.0, math.nan)
         cmds, self._mission_cmds = self._mission_cmds, []
         out = self.mission.step(
-            fresh.t_s, fresh, w.target, w.arm_angle_rad, w.contact_force_n, link_ok, cmds, self.manual_rate_mps
+            fresh.t_s,
+            fresh,
+            w.target,
+            w.arm_angle_rad,
+            w.contact_force_n,
+            link_ok,
+            cmds,
+            self.manual_rate_mps,
         )
         self._last_mission_out = out
         if out.mission.state is MissionState.DONE:
@@ -312,9 +325,13 @@ class ControlCore:
         K, MK = OperatorCommandKind, MissionCommandKind
         x = cmd.extra
         if cmd.kind is K.SELECT_TARGET:
-            return MissionCommand(MK.SELECT_TARGET, track_id=int(x.get("target_index", -1)), source=cmd.source)
+            return MissionCommand(
+                MK.SELECT_TARGET, track_id=int(x.get("target_index", -1)), source=cmd.source
+            )
         if cmd.kind is K.SET_STANDOFF:
-            return MissionCommand(MK.SET_STANDOFF, standoff_m=float(x.get("standoff_m", math.nan)), source=cmd.source)
+            return MissionCommand(
+                MK.SET_STANDOFF, standoff_m=float(x.get("standoff_m", math.nan)), source=cmd.source
+            )
         if cmd.kind is K.MANUAL_DISTANCE:
             on = bool(x.get("manual", 0.0))
             rate = float(x.get("distance_rate_mps", 0.0))

@@ -223,7 +223,9 @@ class ControlTask:
                 align_error_m=_round(out.align_error_m),
                 n_wall_body=[round(float(c), 3) for c in n] if n is not None else None,
                 target_id=tgt.track_id if tgt is not None else -1,
-                target_body_m=[round(c, 3) for c in tgt.p_body_frd_m] if tgt is not None and tgt.valid else None,
+                target_body_m=[round(c, 3) for c in tgt.p_body_frd_m]
+                if tgt is not None and tgt.valid
+                else None,
                 a_body=[round(float(c), 3) for c in out.a_body],
             )
         state = str(mo.state)

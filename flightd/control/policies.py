@@ -499,7 +499,9 @@ class PositionHold:
         return _out(self.name, a, _linear_metric(0.5 * (free + free.T), cfg.metric_gain))
 
 
-def owned_projector(outputs: Sequence[PolicyOutput], weights: Mapping[str, float], threshold: float) -> FloatArray:
+def owned_projector(
+    outputs: Sequence[PolicyOutput], weights: Mapping[str, float], threshold: float
+) -> FloatArray:
     """Projector onto the linear directions where the weighted metrics sum above `threshold`."""
     S = np.zeros((3, 3))
     for out in outputs:

@@ -98,10 +98,18 @@ class MissionControlConfig:
         0.5, "m/s^2", 0.0, 3.0, "preload pressing the seated tip in CONTACT / HOLD (x mass = force)"
     )
     search_push_mps2: float = param(
-        0.1, "m/s^2", 0.0, 3.0, "lighter preload while the tip touches beside the hole, so the servo can slide it in"
+        0.1,
+        "m/s^2",
+        0.0,
+        3.0,
+        "lighter preload while the tip touches beside the hole, so the servo can slide it in",
     )
     rate_hz: float = param(
-        50.0, "Hz", 5.0, 1000.0, "mission and policy steps per second (odometry arrives at 200 Hz; the "
+        50.0,
+        "Hz",
+        5.0,
+        1000.0,
+        "mission and policy steps per second (odometry arrives at 200 Hz; the "
         "vehicle's 80 ms acceleration lag needs no more, and the loop keeps time for everything else)",
     )
     plane_timeout_s: float = param(0.5, "s", 0.05, 10.0, "a ToF wall plane older than this is unknown")
@@ -212,7 +220,12 @@ class MissionController:
             a = arm_angle_rad
             self._rig_cache = (
                 a,
-                (self.rig.T_body_cam(a), self.rig.p_tip_body(a), self.rig.p_tip_cam(), self.rig.T_body_arm(a)[:3, 0]),
+                (
+                    self.rig.T_body_cam(a),
+                    self.rig.p_tip_body(a),
+                    self.rig.p_tip_cam(),
+                    self.rig.T_body_arm(a)[:3, 0],
+                ),
             )
         return self._rig_cache[1]
 

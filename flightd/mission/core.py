@@ -451,7 +451,10 @@ class MissionCore:
 
     def _final(self) -> bool:
         """In the final approach: the reference is at or below final_approach_distance_m."""
-        return self.distance_ref_m <= self.cfg.final_approach_distance_m and self.cfg.final_approach_distance_m > 0
+        return (
+            self.distance_ref_m <= self.cfg.final_approach_distance_m
+            and self.cfg.final_approach_distance_m > 0
+        )
 
     def _clamp_ref(self, d_m: float) -> float:
         return min(self.ref_max_m, max(self.ref_min_m, d_m))

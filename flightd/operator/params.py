@@ -130,7 +130,23 @@ SECTION_ABBREV: dict[str, str] = {
 }
 
 # Unit suffixes dropped from field names: the unit travels in the metadata, not the 16 characters.
-_UNIT_SUFFIXES = ("1ps3", "1ps2", "1ps", "mps2", "mps", "radps", "deg", "rad", "px2", "px", "hz", "ms", "us", "s", "m")
+_UNIT_SUFFIXES = (
+    "1ps3",
+    "1ps2",
+    "1ps",
+    "mps2",
+    "mps",
+    "radps",
+    "deg",
+    "rad",
+    "px2",
+    "px",
+    "hz",
+    "ms",
+    "us",
+    "s",
+    "m",
+)
 
 ChangeCallback = Callable[[str, Any], None]
 

@@ -327,9 +327,18 @@ class RgbdSourceBase:
         self.rgbd = SourceHealth(f"{name}.rgbd", rate_hz)
 
     def deliver_rgbd(
-        self, frame_id: int, t_s: float, color: Any, depth_mm: Any, intrinsics: tuple[int, int, float, float, float, float]
+        self,
+        frame_id: int,
+        t_s: float,
+        color: Any,
+        depth_mm: Any,
+        intrinsics: tuple[int, int, float, float, float, float],
     ) -> bool:
-        if not valid_rgbd(color, depth_mm) or not math.isfinite(t_s) or not all(math.isfinite(float(k)) for k in intrinsics):
+        if (
+            not valid_rgbd(color, depth_mm)
+            or not math.isfinite(t_s)
+            or not all(math.isfinite(float(k)) for k in intrinsics)
+        ):
             self.rgbd.rejected += 1
             return False
         self.rgbd.on_frame(frame_id, t_s, self.now_s())
@@ -345,7 +354,9 @@ class SimRgbdClient(RgbdSourceBase):
     """The simulator's vision-odometry RGBD stream (`flightd sim --vo-port`, FrameKind.RGBD frames whose
     `extra.intrinsics` is [width, height, fx, fy, cx, cy]). Reconnects when the simulator restarts."""
 
-    def __init__(self, bus: Bus, host: str, port: int, now_s: Callable[[], float], rate_hz: float = 30.0) -> None:
+    def __init__(
+        self, bus: Bus, host: str, port: int, now_s: Callable[[], float], rate_hz: float = 30.0
+    ) -> None:
         super().__init__(bus, "sim", now_s, rate_hz)
         self.host, self.port = host, port
         self.decoder = FrameDecoder()
@@ -359,7 +370,9 @@ class SimRgbdClient(RgbdSourceBase):
         if parts is None or not (isinstance(k, list) and len(k) == 6):
             self.rgbd.rejected += 1
             return False
-        return self.deliver_rgbd(f.frame_id, f.t_s, parts[0], parts[1], (int(k[0]), int(k[1]), *map(float, k[2:])))  # type: ignore[arg-type]
+        return self.deliver_rgbd(
+            f.frame_id, f.t_s, parts[0], parts[1], (int(k[0]), int(k[1]), *map(float, k[2:]))
+        )  # type: ignore[arg-type]
 
     def _connected(self) -> FrameDecoder:
         self.connects += 1

@@ -149,7 +149,9 @@ def pack_rgbd(color: np.ndarray, depth_mm: np.ndarray) -> np.ndarray:
     if color.dtype != np.uint8 or color.ndim != 3 or color.shape[2] != 3:
         raise ValueError(f"pack_rgbd: color must be uint8 (H, W, 3), is {color.dtype} {color.shape}")
     if depth_mm.dtype != np.uint16 or depth_mm.shape != color.shape[:2]:
-        raise ValueError(f"pack_rgbd: depth must be uint16 {color.shape[:2]}, is {depth_mm.dtype} {depth_mm.shape}")
+        raise ValueError(
+            f"pack_rgbd: depth must be uint16 {color.shape[:2]}, is {depth_mm.dtype} {depth_mm.shape}"
+        )
     out = np.empty((*color.shape[:2], 5), np.uint8)
     out[..., :3] = color
     out[..., 3:] = depth_mm.astype("<u2", copy=False).view(np.uint8).reshape(*color.shape[:2], 2)
@@ -158,10 +160,17 @@ def pack_rgbd(color: np.ndarray, depth_mm: np.ndarray) -> np.ndarray:
 
 def unpack_rgbd(array: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """(color uint8 (H, W, 3), depth uint16 mm (H, W)) from `pack_rgbd`'s layout; None when malformed."""
-    if not (isinstance(array, np.ndarray) and array.dtype == np.uint8 and array.ndim == 3 and array.shape[2] == 5):
+    if not (
+        isinstance(array, np.ndarray) and array.dtype == np.uint8 and array.ndim == 3 and array.shape[2] == 5
+    ):
         return None
     if array.shape[0] == 0 or array.shape[1] == 0:
         return None
     color = np.ascontiguousarray(array[..., :3])
-    depth = np.ascontiguousarray(array[..., 3:]).view("<u2").reshape(array.shape[:2]).astype(np.uint16, copy=False)
+    depth = (
+        np.ascontiguousarray(array[..., 3:])
+        .view("<u2")
+        .reshape(array.shape[:2])
+        .astype(np.uint16, copy=False)
+    )
     return color, depth

@@ -410,18 +410,22 @@ class Autopilot:
     def truth_record(self) -> dict[str, Any]:
         """One line of the truth log: the TRUE state (not the noisy estimate)."""
         v = self.vehicle
-        return {
-            "t_s": round(self.t_s, 6),
-            "p_ned_m": list(v.p_ned_m),
-            "v_ned_mps": list(v.v_ned_mps),
-            "q_wxyz": list(v.q),
-            "w_frd_radps": list(v.w_frd_radps),
-            "mode": self.mode_name,
-            "armed": self.armed,
-            "landed": self.landed,
-            "servo_angle_rad": self.servo.angle_rad,
-            "wind_ned_mps": list(v.wind_ned_mps),
-        } | self._contact_truth() | self._vision_truth()
+        return (
+            {
+                "t_s": round(self.t_s, 6),
+                "p_ned_m": list(v.p_ned_m),
+                "v_ned_mps": list(v.v_ned_mps),
+                "q_wxyz": list(v.q),
+                "w_frd_radps": list(v.w_frd_radps),
+                "mode": self.mode_name,
+                "armed": self.armed,
+                "landed": self.landed,
+                "servo_angle_rad": self.servo.angle_rad,
+                "wind_ned_mps": list(v.wind_ned_mps),
+            }
+            | self._contact_truth()
+            | self._vision_truth()
+        )
 
     def _vision_truth(self) -> dict[str, Any]:
         """GPS-denied: what the autopilot believes next to the truth, and whether vision drives it."""

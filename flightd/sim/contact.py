@@ -100,8 +100,13 @@ class WallContact:
             centre = bc + R @ np.array([t.hole_offset_m[0], t.hole_offset_m[1], -t.thickness_m])
             self.holes.append(
                 _Hole(
-                    centre, R, bc, (0.5 * t.block_size_m[0], 0.5 * t.block_size_m[1]),
-                    t.thickness_m, 0.5 * t.hole_diameter_m, t.hole_depth_m,
+                    centre,
+                    R,
+                    bc,
+                    (0.5 * t.block_size_m[0], 0.5 * t.block_size_m[1]),
+                    t.thickness_m,
+                    0.5 * t.hole_diameter_m,
+                    t.hole_depth_m,
                 )
             )
         self._in_hole: int | None = None

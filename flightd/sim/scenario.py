@@ -202,7 +202,9 @@ class Scenario:
     contact: ContactConfig = section(ContactConfig, "end-effector tip touching the wall, blocks and holes")
     scene: SceneConfig = section(SceneConfig, "wall, targets, distractors, lighting, camera and ToF models")
     rig: RigGeometry = section(RigGeometry, "camera arm and ToF mount (must match the daemon's profile)")
-    vo_camera: VoCameraConfig = section(VoCameraConfig, "forward RGBD camera in a textured room (vision odometry)")
+    vo_camera: VoCameraConfig = section(
+        VoCameraConfig, "forward RGBD camera in a textured room (vision odometry)"
+    )
 
 
 def load_scenario(path: str | Path | None) -> Scenario:

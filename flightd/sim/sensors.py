@@ -122,7 +122,6 @@ class SensorStreamer(FrameServer):
         self._server: asyncio.Server | None = None
         self.port = 0
 
-
     def tick(self, t_s: float, vehicle: Any, tilt_rad: float) -> None:
         """Called every physics step with the TRUE state; schedules renders that are due."""
         if self._pending is not None and self._pending.done():

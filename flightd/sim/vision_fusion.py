@@ -70,13 +70,17 @@ def decode_vision(msg: Any) -> VisionSample | None:
         if _finite(v_child):
             child = int(msg.child_frame_id)
             v = q_rotate(qq, v_child) if child in (MAV_FRAME_BODY_FRD, MAV_FRAME_BODY_NED) else v_child
-        return VisionSample(msg.time_usec * 1e-6, p, v, qq, int(msg.frame_id) == MAV_FRAME_LOCAL_NED, int(msg.reset_counter))
+        return VisionSample(
+            msg.time_usec * 1e-6, p, v, qq, int(msg.frame_id) == MAV_FRAME_LOCAL_NED, int(msg.reset_counter)
+        )
     if kind == "VISION_POSITION_ESTIMATE":
         p = (float(msg.x), float(msg.y), float(msg.z))
         e = (float(msg.roll), float(msg.pitch), float(msg.yaw))
         if not (_finite(p) and _finite(e)):
             return None
-        return VisionSample(msg.usec * 1e-6, p, None, q_from_euler(*e), False, int(getattr(msg, "reset_counter", 0)))
+        return VisionSample(
+            msg.usec * 1e-6, p, None, q_from_euler(*e), False, int(getattr(msg, "reset_counter", 0))
+        )
     return None
 
 
@@ -144,7 +148,9 @@ class VisionFusion:
     def on_vision(self, m: VisionSample, now_s: float) -> bool:
         """Fuse one measurement (arrived at sim time now_s); False when it could not be used."""
         if not self.aligned or m.reset_counter != self._vision_reset:
-            self._yaw_offset = 0.0 if m.frame_ned else math.remainder(q_yaw(self._q) - q_yaw(m.q_wxyz), 2 * math.pi)
+            self._yaw_offset = (
+                0.0 if m.frame_ned else math.remainder(q_yaw(self._q) - q_yaw(m.q_wxyz), 2 * math.pi)
+            )
             self.p = list(self._to_local(m.p_m))
             if m.v_mps is not None:
                 self.v = list(self._to_local(m.v_mps))

@@ -50,10 +50,18 @@ class VoCameraConfig:
         (6.0, 8.0, 3.0), "m", 1.0, 100.0, "room extent north, east, height"
     )
     room_origin_ned_m: tuple[float, float, float] = param(
-        (-2.0, -3.0, 0.0), "m", -1000.0, 1000.0, "the room's south-west floor corner (min north, min east) in sim NED"
+        (-2.0, -3.0, 0.0),
+        "m",
+        -1000.0,
+        1000.0,
+        "the room's south-west floor corner (min north, min east) in sim NED",
     )
     camera_offset_frd_m: tuple[float, float, float] = param(
-        (0.1, 0.0, -0.12), "m", -2.0, 2.0, "camera position on the body, FRD (must match the daemon's profile)"
+        (0.1, 0.0, -0.12),
+        "m",
+        -2.0,
+        2.0,
+        "camera position on the body, FRD (must match the daemon's profile)",
     )
     n_crates: int = param(0, "", 0, 10, "obstacle crates on the floor (keep the flight path clear)")
     depth_sigma_mm_at_1m: float = param(1.5, "mm", 0.0, 50.0, "depth noise sigma at 1 m (grows with z^2)")
@@ -62,7 +70,9 @@ class VoCameraConfig:
     def validate(self) -> None:
         lo = np.asarray(self.room_origin_ned_m)
         if lo[2] != 0.0:
-            raise ConfigError(f"vo_camera.room_origin_ned_m[2] = {lo[2]:g}: the room's floor is the ground (0)")
+            raise ConfigError(
+                f"vo_camera.room_origin_ned_m[2] = {lo[2]:g}: the room's floor is the ground (0)"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,7 +131,10 @@ class VoCameraStreamer(FrameServer):
 
     def render(self, snap: _Snap) -> tuple[np.ndarray, np.ndarray]:
         color, depth = self.scene.render(
-            self.T_room_cam(snap.p_ned_m, snap.q_wxyz), self.intrinsics, depth_noise=self.noise, noise_key=snap.frame_id
+            self.T_room_cam(snap.p_ned_m, snap.q_wxyz),
+            self.intrinsics,
+            depth_noise=self.noise,
+            noise_key=snap.frame_id,
         )
         return color, depth
 
@@ -136,7 +149,16 @@ class VoCameraStreamer(FrameServer):
             log.exception("vo camera render failed")
             return
         self.rendered += 1
-        extra = {"intrinsics": [self.cfg.width, self.cfg.height, self.cfg.fx, self.cfg.fy, self.cfg.cx, self.cfg.cy]}
+        extra = {
+            "intrinsics": [
+                self.cfg.width,
+                self.cfg.height,
+                self.cfg.fx,
+                self.cfg.fy,
+                self.cfg.cx,
+                self.cfg.cy,
+            ]
+        }
         bufs = encode_frame(FrameKind.RGBD, snap.frame_id, snap.t_s, arr, extra)
         for w in list(self._clients):
             if w.transport.get_write_buffer_size() > MAX_CLIENT_BUFFER_BYTES:

@@ -128,7 +128,9 @@ def sliding_windows(
     """
     stop = n_frames if end is None else end
     if not 0 <= start <= stop <= n_frames:
-        raise ValueError(f"sliding_windows: need 0 <= start <= end <= n_frames, got {start}, {stop}, {n_frames}")
+        raise ValueError(
+            f"sliding_windows: need 0 <= start <= end <= n_frames, got {start}, {stop}, {n_frames}"
+        )
     wlo, whi = window_range
     if not 2 <= wlo <= whi:
         raise ValueError(f"sliding_windows: window_range must satisfy 2 <= min <= max, is {window_range}")
@@ -181,7 +183,9 @@ def write_index(path: str | os.PathLike[str], samples: Iterable[Sample]) -> int:
             rel = seq_abs.relative_to(base).as_posix()
         except ValueError:
             rel = seq_abs.as_posix()  # outside the index's directory: keep it absolute
-        lines.append(json.dumps({"sequence": rel, "method": s.method, "indices": [int(i) for i in s.indices]}))
+        lines.append(
+            json.dumps({"sequence": rel, "method": s.method, "indices": [int(i) for i in s.indices]})
+        )
     tmp = out.with_name(f".{out.name}.tmp")
     tmp.write_text("".join(line + "\n" for line in lines))
     os.replace(tmp, out)
@@ -222,7 +226,9 @@ def sample_relative_poses(seq_poses: ArrayLike, indices: ArrayLike) -> F64:
     P = np.asarray(seq_poses, dtype=np.float64)
     idx = np.asarray(indices, dtype=np.int64)
     if idx.size and (idx.min() < 0 or idx.max() >= len(P)):
-        raise IndexError(f"sample_relative_poses: indices span {idx.min()}..{idx.max()}, sequence has {len(P)} poses")
+        raise IndexError(
+            f"sample_relative_poses: indices span {idx.min()}..{idx.max()}, sequence has {len(P)} poses"
+        )
     sel = P[idx]
     return relative_pose(sel[:-1], sel[1:])
 
@@ -265,7 +271,9 @@ class SpeedStats:
         }
 
 
-def speed_stats(poses: Mapping[Path, ArrayLike] | ArrayLike, samples: Iterable[Sample], fps: float) -> SpeedStats:
+def speed_stats(
+    poses: Mapping[Path, ArrayLike] | ArrayLike, samples: Iterable[Sample], fps: float
+) -> SpeedStats:
     """Mean speed of each sample. `poses`: (N,4,4) for samples of one sequence, or {sequence path: poses}."""
     lin: list[float] = []
     ang: list[float] = []

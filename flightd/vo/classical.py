@@ -131,7 +131,9 @@ def _check_frame(frame: RgbdFrame, intrinsics: Intrinsics, name: str) -> None:
     if color.ndim not in (2, 3) or (color.ndim == 3 and color.shape[2] != 3):
         raise ValueError(f"{name}.color: expected HxWx3 (RGB) or HxW, got shape {color.shape}")
     if not isinstance(depth, np.ndarray) or depth.dtype != np.uint16:
-        raise ValueError(f"{name}.depth_mm: expected a uint16 array, got {getattr(depth, 'dtype', type(depth))}")
+        raise ValueError(
+            f"{name}.depth_mm: expected a uint16 array, got {getattr(depth, 'dtype', type(depth))}"
+        )
     expected = (int(intrinsics.height), int(intrinsics.width))
     if depth.shape != expected or color.shape[:2] != expected:
         raise ValueError(
@@ -182,7 +184,12 @@ class ClassicalOdometry:
         mask = valid.astype(np.uint8) * 255
         self.detections += 1
         corners = cv2.goodFeaturesToTrack(
-            gray, c.max_corners, c.corner_quality, c.corner_min_distance_px, mask=mask, blockSize=c.corner_block_size
+            gray,
+            c.max_corners,
+            c.corner_quality,
+            c.corner_min_distance_px,
+            mask=mask,
+            blockSize=c.corner_block_size,
         )
         if corners is None:
             corners = np.zeros((0, 1, 2), np.float32)
@@ -232,12 +239,24 @@ class ClassicalOdometry:
                 p1_init = uv.reshape(-1, 1, 2).astype(np.float32)
                 flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(
-            kf.gray, curr_gray, p0, p1_init, winSize=self._win, maxLevel=c.klt_levels,
-            criteria=self._criteria, flags=flags,
+            kf.gray,
+            curr_gray,
+            p0,
+            p1_init,
+            winSize=self._win,
+            maxLevel=c.klt_levels,
+            criteria=self._criteria,
+            flags=flags,
         )
         p0b, st2, _ = cv2.calcOpticalFlowPyrLK(
-            curr_gray, kf.gray, p1, p0.copy(), winSize=self._win, maxLevel=c.klt_levels,
-            criteria=self._criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+            curr_gray,
+            kf.gray,
+            p1,
+            p0.copy(),
+            winSize=self._win,
+            maxLevel=c.klt_levels,
+            criteria=self._criteria,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
         )
         fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
         h, w = curr_gray.shape[:2]
@@ -261,8 +280,14 @@ class ClassicalOdometry:
         X = np.ascontiguousarray(kf.points_cam_m[good])
         x = np.ascontiguousarray(p1.reshape(-1, 2)[good].astype(np.float64))
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            X, x, K, None, iterationsCount=c.ransac_iters, reprojectionError=c.ransac_reproj_px,
-            confidence=c.ransac_confidence, flags=cv2.SOLVEPNP_SQPNP,
+            X,
+            x,
+            K,
+            None,
+            iterationsCount=c.ransac_iters,
+            reprojectionError=c.ransac_reproj_px,
+            confidence=c.ransac_confidence,
+            flags=cv2.SOLVEPNP_SQPNP,
         )
         if not ok or inl is None or len(inl) < c.min_inliers:
             n = 0 if inl is None else len(inl)
@@ -274,7 +299,9 @@ class ClassicalOdometry:
         err = np.linalg.norm(proj.reshape(-1, 2) - x, axis=1)
         sel = err < c.inlier_px
         if int(sel.sum()) < c.min_inliers:
-            return failed_pose(f"too few inliers after refinement ({int(sel.sum())} < {c.min_inliers})", int(sel.sum()))
+            return failed_pose(
+                f"too few inliers after refinement ({int(sel.sum())} < {c.min_inliers})", int(sel.sum())
+            )
         Xi, xi = X[sel], x[sel]
         rvec, tvec = cv2.solvePnPRefineLM(Xi, xi, K, None, rvec, tvec)
         n_in = len(Xi)
@@ -292,7 +319,9 @@ class ClassicalOdometry:
         ang = float(np.linalg.norm(rvec))
         dist = float(np.linalg.norm(T_prev_curr[:3, 3]))
         if ang > c.max_rotation_rad or dist > c.max_translation_m:
-            return failed_pose(f"implausible motion ({np.degrees(ang):.1f} deg, {dist:.3f} m per frame)", n_in)
+            return failed_pose(
+                f"implausible motion ({np.degrees(ang):.1f} deg, {dist:.3f} m per frame)", n_in
+            )
 
         # Σ_(r,t) = σ² (JᵀJ)⁻¹ on the inliers (Gauss-Newton covariance of the LM solution).
         proj, jac = cv2.projectPoints(Xi, rvec, tvec, K, None)
@@ -307,7 +336,11 @@ class ClassicalOdometry:
         cov = _cov_prev_curr(rvec.reshape(3), tvec.reshape(3), cov_rt)
         rms = float(np.sqrt(float(res @ res) / max(len(xi), 1)))
         return RelativePose(
-            T_prev_curr, cov, n_in, True, "",
+            T_prev_curr,
+            cov,
+            n_in,
+            True,
+            "",
             debug={"tracks": float(n_tracks), "corners": float(n_corners), "rms_px": rms},
         )
 

@@ -14,7 +14,9 @@ from flightd.schema import ConfigError, param
 class VisionOdometryConfig:
     enabled: bool = param(False, doc="run vision odometry and send it to the autopilot (GPS-denied flight)")
     estimator: str = param(
-        "classical", doc="frame-to-frame motion: classical (features + PnP) or learned (ONNX)", choices=("classical", "learned")
+        "classical",
+        doc="frame-to-frame motion: classical (features + PnP) or learned (ONNX)",
+        choices=("classical", "learned"),
     )
     model_path: str = param("", doc="learned: the ONNX model (default: flightd/models/vo_net.onnx)")
     send: str = param(
@@ -24,9 +26,15 @@ class VisionOdometryConfig:
         choices=("odometry", "vision_position_estimate", "none"),
     )
     fusion: str = param(
-        "ukf", doc="ukf: IMU + vision UKF; none: chain the frame-to-frame poses (no IMU)", choices=("ukf", "none")
+        "ukf",
+        doc="ukf: IMU + vision UKF; none: chain the frame-to-frame poses (no IMU)",
+        choices=("ukf", "none"),
     )
-    source: str = param("sim", doc="RGBD frames: sim (flightd sim --vo-port) or replay (7-Scenes sequence)", choices=("sim", "replay"))
+    source: str = param(
+        "sim",
+        doc="RGBD frames: sim (flightd sim --vo-port) or replay (7-Scenes sequence)",
+        choices=("sim", "replay"),
+    )
     sim_host: str = param("127.0.0.1", doc="sim: RGBD stream host")
     sim_port: int = param(14610, "", 1, 65535, "sim: RGBD stream TCP port (flightd sim --vo-port)")
     replay_dir: str = param("", doc="replay: a 7-Scenes sequence directory (frame-NNNNNN.color.png ...)")
@@ -39,7 +47,9 @@ class VisionOdometryConfig:
         15, "", 1, 1000, "consecutive frames without a usable motion estimate before the filter restarts"
     )
     gyro_noise_radps_sqrthz: float = param(2e-3, "rad/s/sqrt(Hz)", 1e-6, 1.0, "UKF gyro white-noise density")
-    accel_noise_mps2_sqrthz: float = param(2e-2, "m/s^2/sqrt(Hz)", 1e-6, 10.0, "UKF accelerometer noise density")
+    accel_noise_mps2_sqrthz: float = param(
+        2e-2, "m/s^2/sqrt(Hz)", 1e-6, 10.0, "UKF accelerometer noise density"
+    )
     gyro_bias_rw: float = param(2e-5, "rad/s^2/sqrt(Hz)", 0.0, 1.0, "UKF gyro bias random walk")
     accel_bias_rw: float = param(2e-4, "m/s^3/sqrt(Hz)", 0.0, 10.0, "UKF accelerometer bias random walk")
     # replay intrinsics (the sim stream carries its own): 7-Scenes Kinect

@@ -117,7 +117,14 @@ class Intrinsics:
         )
 
     def to_json(self) -> dict[str, float | int]:
-        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+        }
 
     @classmethod
     def from_json(cls, d: Mapping[str, object], source: str = "intrinsics") -> Intrinsics:
@@ -154,9 +161,13 @@ class RgbdFrame:
         if c.dtype != np.uint8 or c.ndim != 3 or c.shape[2] != 3:
             raise ValueError(f"RgbdFrame {self.index}: color must be uint8 (H,W,3), is {c.dtype} {c.shape}")
         if d.dtype != np.uint16 or d.shape != c.shape[:2]:
-            raise ValueError(f"RgbdFrame {self.index}: depth_mm must be uint16 {c.shape[:2]}, is {d.dtype} {d.shape}")
+            raise ValueError(
+                f"RgbdFrame {self.index}: depth_mm must be uint16 {c.shape[:2]}, is {d.dtype} {d.shape}"
+            )
         if self.T_world_cam.shape != (4, 4) or self.T_world_cam.dtype != np.float64:
-            raise ValueError(f"RgbdFrame {self.index}: T_world_cam must be float64 (4,4), is {self.T_world_cam.dtype} {self.T_world_cam.shape}")
+            raise ValueError(
+                f"RgbdFrame {self.index}: T_world_cam must be float64 (4,4), is {self.T_world_cam.dtype} {self.T_world_cam.shape}"
+            )
 
     def depth_m(self) -> NDArray[np.float32]:
         """Depth in metres as float32, NaN where invalid (0 or 65535)."""
@@ -253,7 +264,9 @@ class Sequence:
             for kind in ("color.png", "depth.png", "pose.txt"):
                 if kind not in found.get(fid, ()):
                     # Missing file of an existing frame, or a gap in the numbering.
-                    raise DatasetError(f"{self.path / _frame_name(fid, kind)}: missing (frames {first}..{last} expected contiguous)")
+                    raise DatasetError(
+                        f"{self.path / _frame_name(fid, kind)}: missing (frames {first}..{last} expected contiguous)"
+                    )
         self.frame_ids: tuple[int, ...] = tuple(ids)
 
         self.intrinsics = intrinsics if intrinsics is not None else self._read_intrinsics()
@@ -283,7 +296,9 @@ class Sequence:
                 raise DatasetError(f"{cp}: colour is {cw}x{ch}, intrinsics say {want[0]}x{want[1]}")
             dw, dh, dbits, dtype = _png_header(dp)
             if dtype != _PNG_GREY or dbits != 16:
-                raise DatasetError(f"{dp}: depth must be 16-bit grey (uint16 mm), is {dbits}-bit colour type {dtype}")
+                raise DatasetError(
+                    f"{dp}: depth must be 16-bit grey (uint16 mm), is {dbits}-bit colour type {dtype}"
+                )
             if (dw, dh) != (cw, ch):
                 raise DatasetError(f"{dp}: depth is {dw}x{dh}, colour {cp.name} is {cw}x{ch}")
 
@@ -306,7 +321,9 @@ class Sequence:
         color = _read_color(self._file(fid, "color.png"))
         depth = _read_depth(self._file(fid, "depth.png"))
         if depth.shape != color.shape[:2]:
-            raise DatasetError(f"{self._file(fid, 'depth.png')}: depth {depth.shape} differs from colour {color.shape[:2]}")
+            raise DatasetError(
+                f"{self._file(fid, 'depth.png')}: depth {depth.shape} differs from colour {color.shape[:2]}"
+            )
         return RgbdFrame(index=fid, color=color, depth_mm=depth, T_world_cam=self._poses[j].copy())
 
     def __iter__(self) -> Iterator[RgbdFrame]:
@@ -388,12 +405,16 @@ def write_sequence(
     for frame in frames:
         what = f"{out / _frame_name(n, '*')} (source frame {frame.index})"
         if frame.color.shape[:2] != (intrinsics.height, intrinsics.width):
-            raise DatasetError(f"{what}: image {frame.color.shape[1]}x{frame.color.shape[0]} differs from intrinsics {intrinsics.width}x{intrinsics.height}")
+            raise DatasetError(
+                f"{what}: image {frame.color.shape[1]}x{frame.color.shape[0]} differs from intrinsics {intrinsics.width}x{intrinsics.height}"
+            )
         try:
             T = check_rigid(frame.T_world_cam, what)
         except ValueError as exc:
             raise DatasetError(str(exc)) from exc
-        _atomic_write(out / _frame_name(n, "color.png"), _encode_png(cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR), what))
+        _atomic_write(
+            out / _frame_name(n, "color.png"), _encode_png(cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR), what)
+        )
         _atomic_write(out / _frame_name(n, "depth.png"), _encode_png(frame.depth_mm, what))
         _atomic_write(out / _frame_name(n, "pose.txt"), format_pose(T).encode())
         n += 1

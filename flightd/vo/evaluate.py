@@ -56,7 +56,11 @@ F64 = NDArray[np.float64]
 EVAL_ROOM_SEED0 = 20_000  # held-out rooms: the learned model trains on 1000+ and validates on 9000+
 ALL_ESTIMATORS = ("classical", "learned", "learned_no_aug", "ukf")
 # The paper's Fig. 9 mean absolute roll / pitch / yaw errors, degrees.
-PAPER_FLOORS_DEG = {"paper_vbpet": (0.07, 0.18, 0.31), "paper_ukf": (0.19, 0.34, 0.47), "paper_deepvo": (0.20, 0.31, 0.54)}
+PAPER_FLOORS_DEG = {
+    "paper_vbpet": (0.07, 0.18, 0.31),
+    "paper_ukf": (0.19, 0.34, 0.47),
+    "paper_deepvo": (0.20, 0.31, 0.54),
+}
 PATH_MAX_DEV_FLOOR_M = 0.05
 
 
@@ -148,14 +152,18 @@ def evaluate_sequences(
     """Run every estimator (and the UKF on the classical output) over the held-out sequences."""
     want_ukf = "ukf" in cfg.estimators
     if cfg.n_frames < (4 if want_ukf else 2):
-        raise ValueError(f"n_frames must be >= {4 if want_ukf else 2} (the IMU spline needs 4), is {cfg.n_frames}")
+        raise ValueError(
+            f"n_frames must be >= {4 if want_ukf else 2} (the IMU spline needs 4), is {cfg.n_frames}"
+        )
     accs = {name: _Acc() for name in estimators}
     if want_ukf:
         accs["ukf"] = _Acc()
     classical = estimators.get("classical")
     if want_ukf and classical is None:
         classical = ClassicalOdometry()  # the UKF needs odometry even when the row is not asked for
-    noise = DepthNoise(seed=cfg.seed, sigma_mm_at_1m=cfg.depth_sigma_mm_at_1m, invalid_fraction=cfg.depth_invalid_fraction)
+    noise = DepthNoise(
+        seed=cfg.seed, sigma_mm_at_1m=cfg.depth_sigma_mm_at_1m, invalid_fraction=cfg.depth_invalid_fraction
+    )
     for s in range(cfg.n_sequences):
         scene = RoomScene(EVAL_ROOM_SEED0 + s, size_m=cfg.room_size_m)
         rng = np.random.default_rng([cfg.seed, s])
@@ -167,14 +175,23 @@ def evaluate_sequences(
         ukf = None
         if want_ukf:
             T_wb = poses @ _T_CB
-            imu = imu_from_poses(T_wb, cfg.fps, cfg.imu_rate_hz, rng, cfg.imu_noise,
-                                 gyro_bias_radps=rng.normal(0.0, 0.002, 3), accel_bias_mps2=rng.normal(0.0, 0.03, 3))
+            imu = imu_from_poses(
+                T_wb,
+                cfg.fps,
+                cfg.imu_rate_hz,
+                rng,
+                cfg.imu_noise,
+                gyro_bias_radps=rng.normal(0.0, 0.002, 3),
+                accel_bias_mps2=rng.normal(0.0, 0.03, 3),
+            )
             ukf = VisualInertialUkf(_T_BC, cfg.imu_noise)
             ukf.initialize(T_wb[0], imu.v_world_mps[0])
             t_now = 0.0
         prev: RgbdFrame | None = None
         for k in range(cfg.n_frames):
-            color, depth = scene.render(poses[k], cfg.intrinsics, depth_noise=noise, noise_key=s * 100_000 + k)
+            color, depth = scene.render(
+                poses[k], cfg.intrinsics, depth_noise=noise, noise_key=s * 100_000 + k
+            )
             curr = RgbdFrame(k, color, depth, poses[k].copy())
             if prev is not None:
                 T_true = relative_pose(prev.T_world_cam, curr.T_world_cam)
@@ -241,10 +258,16 @@ def run_evaluation(
         out[name] = rows.get(name)
     out["missing"] = sorted(missing)
     out["missing_reasons"] = missing
-    out["paper_floors_deg"] = {k: dict(zip(("roll_deg", "pitch_deg", "yaw_deg"), v, strict=True)) for k, v in PAPER_FLOORS_DEG.items()}
+    out["paper_floors_deg"] = {
+        k: dict(zip(("roll_deg", "pitch_deg", "yaw_deg"), v, strict=True))
+        for k, v in PAPER_FLOORS_DEG.items()
+    }
     vb = PAPER_FLOORS_DEG["paper_vbpet"]
     out["beats_paper_vbpet"] = {
-        name: all(row[k] is not None and row[k] < f for k, f in zip(("roll_deg", "pitch_deg", "yaw_deg"), vb, strict=True))
+        name: all(
+            row[k] is not None and row[k] < f
+            for k, f in zip(("roll_deg", "pitch_deg", "yaw_deg"), vb, strict=True)
+        )
         for name, row in rows.items()
     }
     flight: FlightResult | None = None
@@ -279,7 +302,10 @@ def run_evaluation(
         "resolution": [cfg.intrinsics.width, cfg.intrinsics.height],
         "room_seeds": [EVAL_ROOM_SEED0 + s for s in range(cfg.n_sequences)],
         "seed": cfg.seed,
-        "depth_noise": {"sigma_mm_at_1m": cfg.depth_sigma_mm_at_1m, "invalid_fraction": cfg.depth_invalid_fraction},
+        "depth_noise": {
+            "sigma_mm_at_1m": cfg.depth_sigma_mm_at_1m,
+            "invalid_fraction": cfg.depth_invalid_fraction,
+        },
         "imu_noise": asdict(cfg.imu_noise),
     }
     out["wall_s"] = round(time.perf_counter() - t0, 1)
@@ -298,7 +324,9 @@ def progress_total(cfg: EvalConfig) -> int:
         from flightd.vo.flightsim import PathReference, square_path
 
         f = cfg.flight
-        ref = PathReference(square_path(f.center_ne_m, f.side_m, f.altitude_m), f.speed_mps, f.ref_accel_mps2, f.hold_s)
+        ref = PathReference(
+            square_path(f.center_ne_m, f.side_m, f.altitude_m), f.speed_mps, f.ref_accel_mps2, f.hold_s
+        )
         n += int(ref.duration_s * f.fps)
     return n
 
@@ -312,7 +340,10 @@ def plot(result: dict[str, Any], flight: FlightResult | None, png: Path) -> None
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
     ax = axes[0]
     rows = [(n, result[n]) for n in ALL_ESTIMATORS if result.get(n)]
-    rows += [(k, dict(zip(("roll_deg", "pitch_deg", "yaw_deg"), v, strict=True))) for k, v in PAPER_FLOORS_DEG.items()]
+    rows += [
+        (k, dict(zip(("roll_deg", "pitch_deg", "yaw_deg"), v, strict=True)))
+        for k, v in PAPER_FLOORS_DEG.items()
+    ]
     keys = ("roll_deg", "pitch_deg", "yaw_deg")
     x = np.arange(len(rows))
     for j, key in enumerate(keys):
@@ -324,7 +355,14 @@ def plot(result: dict[str, Any], flight: FlightResult | None, png: Path) -> None
     ax.set_title("relative pose error (held-out rendered rooms)")
     ax.legend()
     if result.get("missing"):
-        ax.text(0.01, 0.98, "missing: " + ", ".join(result["missing"]), transform=ax.transAxes, va="top", fontsize=8)
+        ax.text(
+            0.01,
+            0.98,
+            "missing: " + ", ".join(result["missing"]),
+            transform=ax.transAxes,
+            va="top",
+            fontsize=8,
+        )
     ax = axes[1]
     if flight is not None:
         w = flight.waypoints_m
@@ -334,7 +372,9 @@ def plot(result: dict[str, Any], flight: FlightResult | None, png: Path) -> None
         ax.set_aspect("equal")
         ax.set_xlabel("east, m")
         ax.set_ylabel("north, m")
-        ax.set_title(f"GPS-denied path following: max dev {flight.max_dev_m * 100:.1f} cm, mean {flight.mean_dev_m * 100:.1f} cm")
+        ax.set_title(
+            f"GPS-denied path following: max dev {flight.max_dev_m * 100:.1f} cm, mean {flight.mean_dev_m * 100:.1f} cm"
+        )
         ax.legend(fontsize=8)
     else:
         ax.set_axis_off()

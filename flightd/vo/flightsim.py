@@ -43,7 +43,15 @@ def square_path(center_ne_m: tuple[float, float], side_m: float, altitude_m: flo
     cn, ce = center_ne_m
     h = side_m / 2.0
     z = -altitude_m
-    return np.array([[cn - h, ce - h, z], [cn + h, ce - h, z], [cn + h, ce + h, z], [cn - h, ce + h, z], [cn - h, ce - h, z]])
+    return np.array(
+        [
+            [cn - h, ce - h, z],
+            [cn + h, ce - h, z],
+            [cn + h, ce + h, z],
+            [cn - h, ce + h, z],
+            [cn - h, ce - h, z],
+        ]
+    )
 
 
 class PathReference:
@@ -185,7 +193,9 @@ def fly_path(
     along = [a + (b - a) * u for a, b in itertools.pairwise(wps) for u in np.linspace(0.0, 1.0, 21)]
     clearance_m = min(scene.clearance_m(q) for q in along)
     if clearance_m < 0.3:
-        raise ValueError(f"fly_path: the path passes {clearance_m:.2f} m from a wall or obstacle (need 0.3 m)")
+        raise ValueError(
+            f"fly_path: the path passes {clearance_m:.2f} m from a wall or obstacle (need 0.3 m)"
+        )
     ref = PathReference(wps, cfg.speed_mps, cfg.ref_accel_mps2, cfg.hold_s)
     T_bc = T_body_cam_forward()
     depth_noise = DepthNoise(cfg.seed, cfg.depth_sigma_mm_at_1m, cfg.depth_invalid_fraction)
@@ -276,9 +286,18 @@ def fly_path(
     n_frames = next_frame - 1
     s = ukf.state()
     return FlightResult(
-        t_s=np.array(ts), p_true_m=p_true, p_est_m=p_est, waypoints_m=wps,
-        max_dev_m=float(dev.max()), mean_dev_m=float(dev.mean()),
-        max_est_err_m=float(est_err.max()), mean_est_err_m=float(est_err.mean()),
-        frames=n_frames, vo_failures=vo_fail, ukf_rejected=s.rejected, ukf_resets=s.resets,
-        ms_per_frame_vo=vo_ms / max(n_frames, 1), ms_per_frame_ukf=1e3 * ukf_s / max(n_frames, 1),
+        t_s=np.array(ts),
+        p_true_m=p_true,
+        p_est_m=p_est,
+        waypoints_m=wps,
+        max_dev_m=float(dev.max()),
+        mean_dev_m=float(dev.mean()),
+        max_est_err_m=float(est_err.max()),
+        mean_est_err_m=float(est_err.mean()),
+        frames=n_frames,
+        vo_failures=vo_fail,
+        ukf_rejected=s.rejected,
+        ukf_resets=s.resets,
+        ms_per_frame_vo=vo_ms / max(n_frames, 1),
+        ms_per_frame_ukf=1e3 * ukf_s / max(n_frames, 1),
     )

@@ -86,4 +86,13 @@ def imu_from_poses(
     Tb[:, :3, :3] = R
     Tb[:, :3, 3] = p
     Tb[:, 3, 3] = 1.0
-    return ImuTrack(np.asarray(t[:m], dtype=np.float64), dt, gyro_meas, accel_meas, Tb, np.asarray(v, dtype=np.float64), bg, ba)
+    return ImuTrack(
+        np.asarray(t[:m], dtype=np.float64),
+        dt,
+        gyro_meas,
+        accel_meas,
+        Tb,
+        np.asarray(v, dtype=np.float64),
+        bg,
+        ba,
+    )

@@ -182,7 +182,9 @@ class LearnedOdometry:
         if meta.get("format") != SIDECAR_FORMAT:
             raise ValueError(f"{side}: format is {meta.get('format')!r}, expected {SIDECAR_FORMAT!r}")
         if intra_op_num_threads < 0:
-            raise ValueError(f"intra_op_num_threads must be >= 0 (0 = ORT default), is {intra_op_num_threads}")
+            raise ValueError(
+                f"intra_op_num_threads must be >= 0 (0 = ORT default), is {intra_op_num_threads}"
+            )
         self.meta: dict[str, Any] = meta
         self.spec = PreprocessSpec.from_dict(meta["preprocess"])
         self.hidden = int(meta["hidden"])

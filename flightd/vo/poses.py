@@ -66,7 +66,9 @@ def check_rigid(T: ArrayLike, name: str, *, tol: float = RIGID_TOL) -> F64:
     R = M[:3, :3]
     ortho_err = float(np.max(np.abs(R.T @ R - np.eye(3))))
     if ortho_err > tol:
-        raise ValueError(f"{name}: rotation part is not orthonormal (max |R^T R - I| = {ortho_err:.3g} > {tol:g})")
+        raise ValueError(
+            f"{name}: rotation part is not orthonormal (max |R^T R - I| = {ortho_err:.3g} > {tol:g})"
+        )
     det = float(np.linalg.det(R))
     if abs(det - 1.0) > tol:
         raise ValueError(f"{name}: rotation part has det {det:.6f}, expected +1 (a reflection?)")
@@ -248,4 +250,3 @@ def angle_errors_deg(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float,
     B = np.asarray(T_true, dtype=np.float64)[:3, :3]
     roll, pitch, yaw = euler_from_quat(matrix_to_quat(B.T @ A))
     return abs(math.degrees(roll)), abs(math.degrees(pitch)), abs(math.degrees(yaw))
-

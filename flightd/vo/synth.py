@@ -158,7 +158,9 @@ class RoomScene:
         self.room_max_m = np.array([self.size_m[0], self.size_m[1], 0.0])
         rng = np.random.default_rng([seed, 1])
         self.boxes_not_placed = 0  # requested obstacles that found no free spot (small rooms)
-        self.boxes: tuple[Box, ...] = tuple(boxes) if boxes is not None else self._place_boxes(rng, n_crates, n_pillars)
+        self.boxes: tuple[Box, ...] = (
+            tuple(boxes) if boxes is not None else self._place_boxes(rng, n_crates, n_pillars)
+        )
         self._faces: list[_Face] = []
         self._build_faces()
         self._atlas, self._tile_offsets = self._bake(np.random.default_rng([seed, 2]))
@@ -166,10 +168,18 @@ class RoomScene:
         inv_texel = 1.0 / self.texture.texel_m
         # map_x = U / texel + (tile_x - u0 / texel): one multiply-add per pixel and one lookup per face
         self._lut_x = np.array(
-            [ox - f.u0_m * inv_texel - 0.5 for f, (ox, _) in zip(self._faces, self._tile_offsets, strict=True)], np.float32
+            [
+                ox - f.u0_m * inv_texel - 0.5
+                for f, (ox, _) in zip(self._faces, self._tile_offsets, strict=True)
+            ],
+            np.float32,
         )
         self._lut_y = np.array(
-            [oy - f.v0_m * inv_texel - 0.5 for f, (_, oy) in zip(self._faces, self._tile_offsets, strict=True)], np.float32
+            [
+                oy - f.v0_m * inv_texel - 0.5
+                for f, (_, oy) in zip(self._faces, self._tile_offsets, strict=True)
+            ],
+            np.float32,
         )
         self._ray_cache: dict[Intrinsics, F32] = {}
 
@@ -203,7 +213,16 @@ class RoomScene:
             u, v = _INPLANE[axis]
             for side in (0, 1):
                 self._faces.append(
-                    _Face(axis, u, v, lo[u], lo[v], _px(hi[u] - lo[u], tex), _px(hi[v] - lo[v], tex), _ROOM_BRIGHTNESS[(axis, side)])
+                    _Face(
+                        axis,
+                        u,
+                        v,
+                        lo[u],
+                        lo[v],
+                        _px(hi[u] - lo[u], tex),
+                        _px(hi[v] - lo[v], tex),
+                        _ROOM_BRIGHTNESS[(axis, side)],
+                    )
                 )
         for b in self.boxes:
             blo, bhi = np.asarray(b.min_m), np.asarray(b.max_m)
@@ -212,7 +231,16 @@ class RoomScene:
                 for side in (0, 1):
                     bright = 0.95 if axis == 2 else 0.7 + 0.08 * (axis + side)
                     self._faces.append(
-                        _Face(axis, u, v, blo[u], blo[v], _px(bhi[u] - blo[u], tex), _px(bhi[v] - blo[v], tex), bright)
+                        _Face(
+                            axis,
+                            u,
+                            v,
+                            blo[u],
+                            blo[v],
+                            _px(bhi[u] - blo[u], tex),
+                            _px(bhi[v] - blo[v], tex),
+                            bright,
+                        )
                     )
 
     @property
@@ -304,7 +332,9 @@ class RoomScene:
         face = np.zeros(d.shape[1], np.int16)
         for a in range(3):
             pos = d[a] > 0
-            t_a = (np.where(pos, np.float32(hi[a] - o[a]), np.float32(lo[a] - o[a])) * inv[a]).astype(np.float32, copy=False)
+            t_a = (np.where(pos, np.float32(hi[a] - o[a]), np.float32(lo[a] - o[a])) * inv[a]).astype(
+                np.float32, copy=False
+            )
             closer = t_a < t
             t = np.where(closer, t_a, t)
             face = np.where(closer, (2 * a + pos).astype(np.int16), face)
@@ -346,7 +376,16 @@ class RoomScene:
         return cast(NDArray[np.uint8], color), depth_mm
 
     def _hit_box(
-        self, b: Box, face0: int, T: F64, intr: Intrinsics, o: F64, d: F32, inv: F32, t: F32, face: NDArray[np.int16]
+        self,
+        b: Box,
+        face0: int,
+        T: F64,
+        intr: Intrinsics,
+        o: F64,
+        d: F32,
+        inv: F32,
+        t: F32,
+        face: NDArray[np.int16],
     ) -> None:
         """Slab test against box b inside its projected pixel rectangle; updates t and face in place."""
         idx = _box_pixels(b, T, intr)
@@ -388,7 +427,14 @@ def _boxes_apart(a: Box, b: Box, gap_m: float) -> bool:
 
 def _box_pixels(b: Box, T_world_cam: F64, intr: Intrinsics) -> NDArray[np.int64] | None:
     """Flat pixel indices of the box's projected bounding rectangle; None = test the whole image."""
-    corners = np.array([[x, y, z, 1.0] for x in (b.min_m[0], b.max_m[0]) for y in (b.min_m[1], b.max_m[1]) for z in (b.min_m[2], b.max_m[2])])
+    corners = np.array(
+        [
+            [x, y, z, 1.0]
+            for x in (b.min_m[0], b.max_m[0])
+            for y in (b.min_m[1], b.max_m[1])
+            for z in (b.min_m[2], b.max_m[2])
+        ]
+    )
     T_cam_world = np.linalg.inv(T_world_cam)
     pc = (T_cam_world @ corners.T)[:3]
     if np.any(pc[2] <= 1e-3):
@@ -404,7 +450,9 @@ def _box_pixels(b: Box, T_world_cam: F64, intr: Intrinsics) -> NDArray[np.int64]
     return (rows + np.arange(u0, u1 + 1, dtype=np.int64)[None, :]).ravel()
 
 
-def _make_texture(rng: np.random.Generator, width_px: int, height_px: int, p: TextureParams, brightness: float) -> NDArray[np.uint8]:
+def _make_texture(
+    rng: np.random.Generator, width_px: int, height_px: int, p: TextureParams, brightness: float
+) -> NDArray[np.uint8]:
     """One face's RGB texture: coloured value noise plus anti-aliased rectangles, discs and lines."""
     texel = p.texel_m
     base = rng.uniform(0.3, 0.7, 3)
@@ -441,10 +489,23 @@ def _make_texture(rng: np.random.Generator, width_px: int, height_px: int, p: Te
             aspect = rng.uniform(0.3, 1.0)
             hw, hh = 0.5 * size_px, 0.5 * size_px * aspect
             ca, sa = math.cos(ang), math.sin(ang)
-            pts = np.array([[cx + ca * x - sa * y, cy + sa * x + ca * y] for x, y in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))])
+            pts = np.array(
+                [
+                    [cx + ca * x - sa * y, cy + sa * x + ca * y]
+                    for x, y in ((-hw, -hh), (hw, -hh), (hw, hh), (-hw, hh))
+                ]
+            )
             cv2.fillPoly(canvas, [np.round(pts * scale).astype(np.int32)], colour, cv2.LINE_AA, shift)
         elif kind == 2:  # disc (blobs)
-            cv2.circle(canvas, (round(cx * scale), round(cy * scale)), max(1, round(0.5 * size_px * scale)), colour, -1, cv2.LINE_AA, shift)
+            cv2.circle(
+                canvas,
+                (round(cx * scale), round(cy * scale)),
+                max(1, round(0.5 * size_px * scale)),
+                colour,
+                -1,
+                cv2.LINE_AA,
+                shift,
+            )
         else:  # line segment
             ang = rng.uniform(0, math.pi)
             dx, dy = 0.5 * size_px * math.cos(ang), 0.5 * size_px * math.sin(ang)
@@ -512,7 +573,9 @@ def random_trajectory(
         raise ValueError(f"random_trajectory: need n_frames >= 1 and fps > 0, got {n_frames}, {fps}")
     vmin, vmax = speed_range_mps
     if not 0 <= vmin <= vmax or vmax <= 0:
-        raise ValueError(f"random_trajectory: speed_range_mps must satisfy 0 <= min <= max, max > 0; is {speed_range_mps}")
+        raise ValueError(
+            f"random_trajectory: speed_range_mps must satisfy 0 <= min <= max, max > 0; is {speed_range_mps}"
+        )
     if scene is not None:
         bounds = _Bounds(scene.room_min_m.copy(), scene.room_max_m.copy(), scene.boxes)
     elif bounds_min_m is not None and bounds_max_m is not None:
@@ -520,10 +583,24 @@ def random_trajectory(
     else:
         raise ValueError("random_trajectory: give scene or bounds_min_m and bounds_max_m")
     if np.any(bounds.hi_m - bounds.lo_m <= 2 * margin_m):
-        raise ValueError(f"random_trajectory: bounds {bounds.lo_m}..{bounds.hi_m} leave no room for margin {margin_m} m")
+        raise ValueError(
+            f"random_trajectory: bounds {bounds.lo_m}..{bounds.hi_m} leave no room for margin {margin_m} m"
+        )
     for _ in range(max_attempts):
-        out = _try_random_flight(rng, n_frames, 1.0 / fps, bounds, vmin, vmax, yaw_rate_range_radps, margin_m,
-                                 accel_sigma_mps2, accel_tau_s, vertical_scale, max_tilt_rad)
+        out = _try_random_flight(
+            rng,
+            n_frames,
+            1.0 / fps,
+            bounds,
+            vmin,
+            vmax,
+            yaw_rate_range_radps,
+            margin_m,
+            accel_sigma_mps2,
+            accel_tau_s,
+            vertical_scale,
+            max_tilt_rad,
+        )
         if out is not None:
             return out
     raise RuntimeError(f"random_trajectory: no flight kept {margin_m} m clearance in {max_attempts} attempts")
@@ -579,12 +656,19 @@ def _try_random_flight(
         speed = float(np.linalg.norm(v))
         if speed > 1e-6:
             a += k_speed * (speed_target - speed) * v / speed
-        brake_m = max(0.7, vmax * vmax / k_rep)  # repulsion starts twice the braking distance outside the margin
+        brake_m = max(
+            0.7, vmax * vmax / k_rep
+        )  # repulsion starts twice the braking distance outside the margin
         for axis in range(3):
             for sign, dist in ((1.0, p[axis] - bounds.lo_m[axis]), (-1.0, bounds.hi_m[axis] - p[axis])):
                 gap = dist - margin_m
                 if gap < brake_m:
-                    a[axis] += sign * k_rep * (1.0 - max(gap, 0.0) / brake_m) * (1.0 + 2.0 * max(0.0, -sign * v[axis]))
+                    a[axis] += (
+                        sign
+                        * k_rep
+                        * (1.0 - max(gap, 0.0) / brake_m)
+                        * (1.0 + 2.0 * max(0.0, -sign * v[axis]))
+                    )
         for b in bounds.boxes:
             dist, normal = b.distance_m(p)
             gap = dist - margin_m
@@ -600,7 +684,9 @@ def _try_random_flight(
 
         if rng.random() < dt / 3.0:  # new target speed every ~3 s
             speed_target = rng.uniform(vmin, vmax)
-        yaw_rate = float(np.clip(yaw_rate + rng.normal(0.0, 0.8) * math.sqrt(dt) - yaw_rate * dt / 2.0, yr_lo, yr_hi))
+        yaw_rate = float(
+            np.clip(yaw_rate + rng.normal(0.0, 0.8) * math.sqrt(dt) - yaw_rate * dt / 2.0, yr_lo, yr_hi)
+        )
         yaw = math.remainder(yaw + yaw_rate * dt, 2 * math.pi)
     return out
 

@@ -166,7 +166,9 @@ class VisionOdometryTask:
             if s is not None:
                 self.core.add_imu(s)
         elif kind == "ATTITUDE_QUATERNION":
-            self.core.set_attitude_hint(msg.time_boot_ms * 1e-3, (float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4)))
+            self.core.set_attitude_hint(
+                msg.time_boot_ms * 1e-3, (float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4))
+            )
 
     async def _request_imu(self) -> None:
         """Ask the autopilot for HIGHRES_IMU at imu_rate_hz until it comes (PX4 streams it slowly)."""
@@ -174,7 +176,9 @@ class VisionOdometryTask:
             await self.link.wait_heartbeat(WAIT_LINK_S)
             before = self.core.imu_samples
             try:
-                await self.link.command(self.link.flavour.set_message_interval(HIGHRES_IMU_ID, self.cfg.imu_rate_hz), retries=1)
+                await self.link.command(
+                    self.link.flavour.set_message_interval(HIGHRES_IMU_ID, self.cfg.imu_rate_hz), retries=1
+                )
             except Exception as e:  # LinkError or a closed link: try again later
                 log.warning("HIGHRES_IMU request refused", error=str(e))
             await self.link.clock.sleep(IMU_REQUEST_RETRY_S)
@@ -187,7 +191,11 @@ class VisionOdometryTask:
 
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
-        requester = asyncio.create_task(self._request_imu(), name="vo imu request") if self.cfg.fusion == "ukf" else None
+        requester = (
+            asyncio.create_task(self._request_imu(), name="vo imu request")
+            if self.cfg.fusion == "ukf"
+            else None
+        )
         sub = self.t_rgbd.subscribe()
         try:
             while True:
@@ -209,7 +217,9 @@ class VisionOdometryTask:
     def _emit(self, out: VioOutput) -> None:
         var_p = (float(out.pose_cov_6x6[0, 0]), float(out.pose_cov_6x6[1, 1]), float(out.pose_cov_6x6[2, 2]))
         self.t_out.publish(
-            VisionOdometry(out.t_s, out.p_m, out.v_mps, out.q_wxyz, out.w_frd_radps, var_p, out.vo_ok, out.reset_counter)
+            VisionOdometry(
+                out.t_s, out.p_m, out.v_mps, out.q_wxyz, out.w_frd_radps, var_p, out.vo_ok, out.reset_counter
+            )
         )
         self._out_t = [*self._out_t[-RATE_WINDOW + 1 :], out.t_s]
         if self.cfg.send == "none":
@@ -253,10 +263,14 @@ def make_vision_odometry(cfg: VisionOdometryConfig, bus: Bus, link: Any) -> Visi
         from flightd.vo.classical import ClassicalOdometry
 
         est = ClassicalOdometry()
-    noise = ImuNoise(cfg.gyro_noise_radps_sqrthz, cfg.accel_noise_mps2_sqrthz, cfg.gyro_bias_rw, cfg.accel_bias_rw)
+    noise = ImuNoise(
+        cfg.gyro_noise_radps_sqrthz, cfg.accel_noise_mps2_sqrthz, cfg.gyro_bias_rw, cfg.accel_bias_rw
+    )
     T_body_cam = T_BODY_CAM_FORWARD.copy()
     T_body_cam[:3, 3] = cfg.camera_offset_frd_m
-    core = VioCore(est, fusion=cfg.fusion, imu_noise=noise, T_body_cam=T_body_cam, max_failures=cfg.max_failures)
+    core = VioCore(
+        est, fusion=cfg.fusion, imu_noise=noise, T_body_cam=T_body_cam, max_failures=cfg.max_failures
+    )
     task = VisionOdometryTask(cfg, bus, link, core)
     if hasattr(link, "add_listener"):
         link.add_listener(task.on_mavlink)

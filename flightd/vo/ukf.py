@@ -133,7 +133,9 @@ class _BatchUkf(UnscentedKalmanFilter):  # type: ignore[misc]
 
     fx_batch: object = None
 
-    def predict(self, dt: float | None = None, UT: object = None, fx: object = None, **fx_args: object) -> None:
+    def predict(
+        self, dt: float | None = None, UT: object = None, fx: object = None, **fx_args: object
+    ) -> None:
         dt = self._dt if dt is None else dt
         sigmas = self.points_fn.sigma_points(self.x, self.P)  # type: ignore[has-type]
         self.sigmas_f = self.fx_batch(sigmas, dt, **fx_args)  # type: ignore[operator]
@@ -379,7 +381,10 @@ class VisualInertialUkf:
             u.x, u.P = x0, P0
             self.rejected += 1
             return False
-        if not (np.all(np.isfinite(u.x)) and np.all(np.isfinite(u.P))) or u.mahalanobis > self.max_mahalanobis:
+        if (
+            not (np.all(np.isfinite(u.x)) and np.all(np.isfinite(u.P)))
+            or u.mahalanobis > self.max_mahalanobis
+        ):
             u.x, u.P = x0, P0  # outlier (or numerical failure): keep the prior
             self.rejected += 1
             return False
@@ -413,7 +418,9 @@ class VisualInertialUkf:
         R_bx, t_bx = (self._R_bc, self._t_bc) if frame == "cam" else (np.eye(3), np.zeros(3))
         R_meas = T[:3, :3]
         z = np.concatenate([T[:3, 3], np.zeros(3)])
-        return self._update(z, self._meas_cov(cov_6x6, R_meas), self._hx_abs, R_meas=R_meas, R_bx=R_bx, t_bx=t_bx)
+        return self._update(
+            z, self._meas_cov(cov_6x6, R_meas), self._hx_abs, R_meas=R_meas, R_bx=R_bx, t_bx=t_bx
+        )
 
     def update_relative(self, T_prev_curr: F64, cov_6x6: F64) -> bool:
         """Camera motion since the last ``clone()`` (as ``RelativePose`` gives it), then re-clone.

@@ -83,7 +83,9 @@ class VioCore:
         self.estimator = estimator
         self.fusion = fusion
         self.noise = imu_noise or ImuNoise()
-        self.T_body_cam = T_BODY_CAM_FORWARD.copy() if T_body_cam is None else np.asarray(T_body_cam, dtype=np.float64)
+        self.T_body_cam = (
+            T_BODY_CAM_FORWARD.copy() if T_body_cam is None else np.asarray(T_body_cam, dtype=np.float64)
+        )
         self.max_failures = max_failures
         self.ukf: VisualInertialUkf | None = None
         self._imu: collections.deque[Imu] = collections.deque()
@@ -140,7 +142,9 @@ class VioCore:
     def _intrinsics(self, k: tuple[int, int, float, float, float, float]) -> Intrinsics:
         intr = self._intr.get(k)
         if intr is None:
-            intr = self._intr[k] = Intrinsics(int(k[0]), int(k[1]), float(k[2]), float(k[3]), float(k[4]), float(k[5]))
+            intr = self._intr[k] = Intrinsics(
+                int(k[0]), int(k[1]), float(k[2]), float(k[3]), float(k[4]), float(k[5])
+            )
         return intr
 
     def process(self, cap: RgbdCapture) -> VioOutput | None:

@@ -29,11 +29,17 @@ async def test_takeoff_and_a_1m_leg_on_vision_odometry_only(tmp_path):
     ports = SitlPorts.pick()
     truth_path = str(tmp_path / "truth.jsonl")
     sim = await start_sim(
-        ports, scenario="profiles/scenarios/gps_denied.yaml", seed=3, truth_log=truth_path, extra=("--vo-port", "0")
+        ports,
+        scenario="profiles/scenarios/gps_denied.yaml",
+        seed=3,
+        truth_log=truth_path,
+        extra=("--vo-port", "0"),
     )
     vo_port = sim.find("sim ready")[0]["vo_port"]
     daemon = await start_daemon(
-        ports, profile="profiles/sitl_gps_denied.yaml", overrides=(f"vision_odometry.sim_port={vo_port}", PLAN)
+        ports,
+        profile="profiles/sitl_gps_denied.yaml",
+        overrides=(f"vision_odometry.sim_port={vo_port}", PLAN),
     )
     try:
         await daemon.wait_event("plan step", 45, name="hold 30s")

@@ -54,7 +54,9 @@ def fly(
     rig = RigExtrinsics(sc.rig)
     contact = WallContact(ContactConfig(), sc.scene, rig, lambda: 0.0)
     veh = Vehicle(veh_cfg, wind, sc.odometry, seed=seed, contact_force=contact)
-    lim = limits or Limits(max_accel_mps2=3.0, max_velocity_mps=1.0, max_tilt_rad=math.radians(30), max_altitude_m=10.0)
+    lim = limits or Limits(
+        max_accel_mps2=3.0, max_velocity_mps=1.0, max_tilt_rad=math.radians(30), max_altitude_m=10.0
+    )
     ctrl = MissionController(
         mission or MissionConfig(),
         policies or PoliciesConfig(),
@@ -97,8 +99,21 @@ def fly(
         p_b = R.T @ (hole_w - np.asarray(true.p_ned_m)) + rng.normal(0.0, target_noise_m, 3)
         p_c = apply_T(inv_T(T_bc), p_b)
         tgt = TrackEstimate(
-            t, 0, True, TargetState.FOUND, True, True, tuple(hole_w), tuple(p_b), tuple(p_c),
-            (0.0, 0.0, 0.0), (1e-4,) * 3, float(np.linalg.norm(p_c)), True, 100, t,
+            t,
+            0,
+            True,
+            TargetState.FOUND,
+            True,
+            True,
+            tuple(hole_w),
+            tuple(p_b),
+            tuple(p_c),
+            (0.0, 0.0, 0.0),
+            (1e-4,) * 3,
+            float(np.linalg.norm(p_c)),
+            True,
+            100,
+            t,
         )
         todo = [cmds.pop(tc) for tc in sorted(cmds) if tc <= t]
         if k == 0:

@@ -27,7 +27,13 @@ PEG_MISSION = MissionConfig(
 # As profiles/sitl_mission.yaml: stiffer servo than the thesis's, integral action and hover on.
 PEG_POLICIES = PoliciesConfig(
     enabled=(
-        "visual_servo", "normal_keeping", "distance_keeping", "stabilisation", "damping", "integral", "hover",
+        "visual_servo",
+        "normal_keeping",
+        "distance_keeping",
+        "stabilisation",
+        "damping",
+        "integral",
+        "hover",
     ),
     visual_servo=VisualServoConfig(kp_1ps2=16.0, kd_1ps=8.0),
     distance_keeping=DistanceKeepingConfig(time_constant_s=0.5, kv_1ps=4.0),
@@ -37,7 +43,12 @@ PEG_POLICIES = PoliciesConfig(
 
 def test_peg_goes_in_and_stays_in_for_the_hold_under_gusts_and_noise() -> None:
     log, ctrl = fly(
-        duration_s=90.0, seed=3, mission=PEG_MISSION, policies=PEG_POLICIES, gust_std_mps=0.3, target_noise_m=0.001
+        duration_s=90.0,
+        seed=3,
+        mission=PEG_MISSION,
+        policies=PEG_POLICIES,
+        gust_std_mps=0.3,
+        target_noise_m=0.001,
     )
     order = [e[2] for e in log.events]
     assert order[:4] == ["acquire", "align", "approach", "contact"], log.events
@@ -59,7 +70,9 @@ def test_peg_goes_in_and_stays_in_for_the_hold_under_gusts_and_noise() -> None:
 
 def test_operator_abort_backs_off_to_the_standoff_and_hovers() -> None:
     abort = MissionCommand(MissionCommandKind.ABORT, source="test")
-    log, ctrl = fly(duration_s=40.0, seed=1, mission=PEG_MISSION, policies=PEG_POLICIES, commands={20.0: abort})
+    log, ctrl = fly(
+        duration_s=40.0, seed=1, mission=PEG_MISSION, policies=PEG_POLICIES, commands={20.0: abort}
+    )
     assert ("approach", "abort") in [(e[1], e[2]) for e in log.events]
     assert log.state[-1] == "abort"
     st = ctrl.status()

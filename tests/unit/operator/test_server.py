@@ -345,15 +345,30 @@ def test_telemetry_carries_the_mission_and_the_selected_target() -> None:
     from flightd.tracking.core import TargetState, TrackEstimate
 
     bus = Bus()
-    server = OperatorServer(OperatorServerConfig("udpin:127.0.0.1:0", SYSID), ParamTable(Profile()), bus, lambda: 1.0)
+    server = OperatorServer(
+        OperatorServerConfig("udpin:127.0.0.1:0", SYSID), ParamTable(Profile()), bus, lambda: 1.0
+    )
     assert "msn_state" not in server.telemetry()
     bus.topic("mission_status", MissionStatus).publish(
         MissionStatus(1.0, "approach", "aligned", "contact", 0.42, 0.003, 0.4, False, False, 1.0, 7)
     )
     bus.topic("target_estimate", TrackEstimate).publish(
         TrackEstimate(
-            1.0, 7, True, TargetState.FOUND, True, True, (3.0, 0.0, -1.5), (1.0, 0.02, 0.01),
-            (0.02, 0.01, 1.0), (0.0, 0.0, 0.0), (1e-4,) * 3, 1.0, True, 30, 0.9,
+            1.0,
+            7,
+            True,
+            TargetState.FOUND,
+            True,
+            True,
+            (3.0, 0.0, -1.5),
+            (1.0, 0.02, 0.01),
+            (0.02, 0.01, 1.0),
+            (0.0, 0.0, 0.0),
+            (1e-4,) * 3,
+            1.0,
+            True,
+            30,
+            0.9,
         )
     )
     tm = server.telemetry()

@@ -76,7 +76,9 @@ def test_rgbd_frame_round_trip_keeps_colour_and_depth_exactly():
     color = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
     depth = rng.integers(0, 65536, (24, 32), dtype=np.uint16)
     depth[0, 0], depth[0, 1] = 65535, 0  # the invalid codes survive too
-    data = blob(FrameKind.RGBD, 7, 1.25, pack_rgbd(color, depth), {"intrinsics": [32, 24, 30.0, 30.0, 15.5, 11.5]})
+    data = blob(
+        FrameKind.RGBD, 7, 1.25, pack_rgbd(color, depth), {"intrinsics": [32, 24, 30.0, 30.0, 15.5, 11.5]}
+    )
     frames = FrameDecoder().feed(data)
     assert len(frames) == 1 and frames[0].kind is FrameKind.RGBD and frames[0].t_s == 1.25
     out = unpack_rgbd(frames[0].array)

@@ -98,13 +98,31 @@ def test_frd_vision_frame_is_rotated_onto_local_ned_by_the_yaw_difference():
 def _odometry(t_s: float, p, frame: int = MAV_FRAME_LOCAL_FRD, reset: int = 0):
     nan21 = [float("nan")] + [0.0] * 20
     return mavlink.MAVLink_odometry_message(
-        round(t_s * 1e6), frame, 12, p[0], p[1], p[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-        0.0, 0.0, 0.0, nan21, nan21, reset, mavlink.MAV_ESTIMATOR_TYPE_VISION, 100,
+        round(t_s * 1e6),
+        frame,
+        12,
+        p[0],
+        p[1],
+        p[2],
+        [1.0, 0.0, 0.0, 0.0],
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        nan21,
+        nan21,
+        reset,
+        mavlink.MAV_ESTIMATOR_TYPE_VISION,
+        100,
     )
 
 
 def test_autopilot_position_comes_from_the_companion_vision_only():
-    ap = Autopilot(scenario_from_dict({"odometry": {"source": "vision", "ekf_init_s": 0.0, "vision_timeout_s": 0.3}}))
+    ap = Autopilot(
+        scenario_from_dict({"odometry": {"source": "vision", "ekf_init_s": 0.0, "vision_timeout_s": 0.3}})
+    )
     tx, rx = MavCodec(1, 191), MavCodec(1, 1)  # the companion shares the vehicle's system id
     for _ in range(100):
         ap.step()

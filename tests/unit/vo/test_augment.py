@@ -102,7 +102,13 @@ def test_sliding_window_invariants(
     end = data.draw(st.integers(start, n))
     wmax = wmin + wextra
     wins = sliding_windows(
-        n, start=start, end=end, window_range=(wmin, wmax), stride=stride, rng=np.random.default_rng(seed), per_window_size=per_window
+        n,
+        start=start,
+        end=end,
+        window_range=(wmin, wmax),
+        stride=stride,
+        rng=np.random.default_rng(seed),
+        per_window_size=per_window,
     )
     for k, w in enumerate(wins):
         assert _strictly_increasing_in(w, n)
@@ -130,7 +136,9 @@ def test_sliding_windows_count() -> None:
 @given(st.integers(101, 300), seeds)
 def test_sample_relative_poses_compose_to_first_last(n: int, seed: int) -> None:
     poses = _walk(n, seed % 1000)
-    for idx in mbda(n, np.random.default_rng(seed), rounds=2) + sliding_windows(n, window_range=(7, 7), stride=50):
+    for idx in mbda(n, np.random.default_rng(seed), rounds=2) + sliding_windows(
+        n, window_range=(7, 7), stride=50
+    ):
         rel = sample_relative_poses(poses, idx)
         assert rel.shape == (len(idx) - 1, 4, 4)
         np.testing.assert_allclose(compose(*rel), relative_pose(poses[idx[0]], poses[idx[-1]]), atol=1e-9)

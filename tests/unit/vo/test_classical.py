@@ -22,7 +22,9 @@ N_FRAMES = 8
 @pytest.fixture(scope="module")
 def frames() -> list[RgbdFrame]:
     scene = RoomScene(11, size_m=(4.0, 4.0, 2.5))
-    poses = random_trajectory(np.random.default_rng(5), N_FRAMES, 30.0, speed_range_mps=(0.6, 1.0), scene=scene)
+    poses = random_trajectory(
+        np.random.default_rng(5), N_FRAMES, 30.0, speed_range_mps=(0.6, 1.0), scene=scene
+    )
     return list(render_sequence(scene, poses, INTR))
 
 
@@ -152,10 +154,14 @@ def test_depth_holes_are_tolerated(frames: list[RgbdFrame]) -> None:
 def test_wrong_dtypes_and_shapes_raise(frames: list[RgbdFrame]) -> None:
     f = frames[0]
     vo = ClassicalOdometry()
-    float_depth = SimpleNamespace(index=0, color=f.color, depth_mm=f.depth_mm.astype(np.float32), T_world_cam=f.T_world_cam)
+    float_depth = SimpleNamespace(
+        index=0, color=f.color, depth_mm=f.depth_mm.astype(np.float32), T_world_cam=f.T_world_cam
+    )
     with pytest.raises(ValueError, match=r"depth_mm: expected a uint16"):
         vo.estimate(float_depth, f, INTR)  # type: ignore[arg-type]
-    float_color = SimpleNamespace(index=0, color=f.color.astype(np.float32), depth_mm=f.depth_mm, T_world_cam=f.T_world_cam)
+    float_color = SimpleNamespace(
+        index=0, color=f.color.astype(np.float32), depth_mm=f.depth_mm, T_world_cam=f.T_world_cam
+    )
     with pytest.raises(ValueError, match=r"color: expected a uint8"):
         vo.estimate(f, float_color, INTR)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"expected color and depth of 240x320"):
@@ -168,7 +174,10 @@ def test_chained_lateral_motion_has_small_scale_drift(blur_px: float, should_pas
     # When the odometry is chained, Then the travelled distance is short by less than 0.45 %; without
     # the pre-blur, pixel locking on the aliased texture makes it ~0.6 % (measured 0.29 % and 0.64 %).
     scene = RoomScene(7, n_pillars=0)
-    poses = [T_world_cam_from_body(np.array([3.0 + 0.5 * k / 30.0, 2.0, -1.5]), 0.0, 0.0, np.pi / 2) for k in range(45)]
+    poses = [
+        T_world_cam_from_body(np.array([3.0 + 0.5 * k / 30.0, 2.0, -1.5]), 0.0, 0.0, np.pi / 2)
+        for k in range(45)
+    ]
     frames = [RgbdFrame(k, *scene.render(T, INTR), T) for k, T in enumerate(poses)]
     vo = ClassicalOdometry(ClassicalConfig(pre_blur_sigma_px=blur_px))
     T = poses[0].copy()

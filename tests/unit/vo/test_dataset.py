@@ -127,7 +127,9 @@ def test_real_seven_scenes_layout_loads(tmp_path: Path) -> None:
 
 
 def test_write_scene_round_trip(tmp_path: Path) -> None:
-    counts = write_scene(tmp_path, {"seq-01": _frames(2), "seq-03": _frames(3, seed=1)}, {"seq-02": _frames(2, seed=2)}, SMALL)
+    counts = write_scene(
+        tmp_path, {"seq-01": _frames(2), "seq-03": _frames(3, seed=1)}, {"seq-02": _frames(2, seed=2)}, SMALL
+    )
     assert counts == {"seq-01": 2, "seq-03": 3, "seq-02": 2}
     assert (tmp_path / "TrainSplit.txt").read_text() == "sequence1\nsequence3\n"
     splits = read_splits(tmp_path)

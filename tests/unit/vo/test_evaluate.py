@@ -19,8 +19,16 @@ from flightd.vo.flightsim import FlightConfig, PathReference, fly_path, path_dev
 TOOLS = Path(__file__).resolve().parents[3] / "tools"
 SMALL = SEVEN_SCENES.scaled(0.25)  # 160x120: rendering and odometry in a few ms per frame
 ROOM = (4.0, 4.0, 2.5)
-TINY_FLIGHT = FlightConfig(side_m=0.3, ref_accel_mps2=1.0, hold_s=0.3, center_ne_m=(2.0, 2.0), room_size_m=ROOM,
-                           intrinsics=SMALL, yaw_rad=0.0, scene_seed=3)
+TINY_FLIGHT = FlightConfig(
+    side_m=0.3,
+    ref_accel_mps2=1.0,
+    hold_s=0.3,
+    center_ne_m=(2.0, 2.0),
+    room_size_m=ROOM,
+    intrinsics=SMALL,
+    yaw_rad=0.0,
+    scene_seed=3,
+)
 
 
 def _tool(name: str) -> ModuleType:
@@ -94,7 +102,19 @@ def test_run_evaluation_emits_complete_json_and_a_png(tmp_path: Path) -> None:
 
 def test_evaluate_tool_prints_exactly_one_json_object(capsys: pytest.CaptureFixture[str]) -> None:
     tool = _tool("evaluate_vo")
-    rc = tool.main(["--no-flight", "--sequences", "1", "--frames", "4", "--estimators", "classical,ukf", "--json", "--no-plot"])
+    rc = tool.main(
+        [
+            "--no-flight",
+            "--sequences",
+            "1",
+            "--frames",
+            "4",
+            "--estimators",
+            "classical,ukf",
+            "--json",
+            "--no-plot",
+        ]
+    )
     assert rc == 0
     out = capsys.readouterr().out
     res = json.loads(out)  # the whole stdout is one object
@@ -105,10 +125,26 @@ def test_evaluate_tool_prints_exactly_one_json_object(capsys: pytest.CaptureFixt
 
 def test_table_printer_handles_missing_rows(capsys: pytest.CaptureFixture[str]) -> None:
     tool = _tool("evaluate_vo")
-    row = {"roll_deg": 0.001, "pitch_deg": 0.002, "yaw_deg": 0.003, "max_deg": 0.01, "trans_err_mm": 0.3,
-           "ms_per_frame": 20.0, "pairs": 9, "failures": 0}
-    tool.print_table({"classical": row, "learned": None, "missing": ["learned"], "missing_reasons": {"learned": "no model"},
-                      "path_max_dev_m": None}, sys.stdout)
+    row = {
+        "roll_deg": 0.001,
+        "pitch_deg": 0.002,
+        "yaw_deg": 0.003,
+        "max_deg": 0.01,
+        "trans_err_mm": 0.3,
+        "ms_per_frame": 20.0,
+        "pairs": 9,
+        "failures": 0,
+    }
+    tool.print_table(
+        {
+            "classical": row,
+            "learned": None,
+            "missing": ["learned"],
+            "missing_reasons": {"learned": "no model"},
+            "path_max_dev_m": None,
+        },
+        sys.stdout,
+    )
     out = capsys.readouterr().out
     assert "classical" in out and "missing" in out and "no model" in out and "paper_vbpet" in out
 

@@ -169,8 +169,12 @@ def rendered() -> tuple[list[list], object]:
     return _rendered_sequences()
 
 
-@pytest.mark.parametrize(("path", "name"), [(MODEL_AUG_PATH, "learned"), (MODEL_NOAUG_PATH, "learned_no_aug")])
-def test_shipped_model_predicts_rendered_motion(path: Path, name: str, rendered: tuple[list[list], object]) -> None:
+@pytest.mark.parametrize(
+    ("path", "name"), [(MODEL_AUG_PATH, "learned"), (MODEL_NOAUG_PATH, "learned_no_aug")]
+)
+def test_shipped_model_predicts_rendered_motion(
+    path: Path, name: str, rendered: tuple[list[list], object]
+) -> None:
     from flightd.vo.estimator import RelativePoseEstimator
     from flightd.vo.poses import relative_pose, rotation_angle_rad
 

@@ -64,7 +64,9 @@ def test_elementary_quaternions_use_the_matching_imaginary_unit() -> None:
     np.testing.assert_allclose(quat_from_euler(0, math.pi / 2, 0), [h, 0, h, 0], atol=1e-12)
     np.testing.assert_allclose(quat_from_euler(0, 0, math.pi / 2), [h, 0, 0, h], atol=1e-12)
     # And a yaw of 90 degrees takes x to y (right-handed, z up in that frame)
-    np.testing.assert_allclose(quat_to_matrix(quat_from_euler(0, 0, math.pi / 2)) @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        quat_to_matrix(quat_from_euler(0, 0, math.pi / 2)) @ [1, 0, 0], [0, 1, 0], atol=1e-12
+    )
 
 
 @given(angles, pitches, angles)

@@ -139,7 +139,9 @@ def test_gain_and_depth_noise(room: RoomScene) -> None:
 
 def test_random_trajectory_is_smooth_and_keeps_clearance(room: RoomScene) -> None:
     fps = 30.0
-    poses = random_trajectory(np.random.default_rng(11), 900, fps, (0.3, 1.0), (-0.5, 0.5), scene=room, margin_m=0.5)
+    poses = random_trajectory(
+        np.random.default_rng(11), 900, fps, (0.3, 1.0), (-0.5, 0.5), scene=room, margin_m=0.5
+    )
     assert poses.shape == (900, 4, 4)
     p = poses[:, :3, 3]
     # Clearance from walls, floor, ceiling and obstacles
@@ -168,7 +170,9 @@ def test_random_trajectory_is_deterministic() -> None:
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     with pytest.raises(ValueError, match="margin"):
-        random_trajectory(np.random.default_rng(5), 10, 30.0, bounds_min_m=[0, 0, -1], bounds_max_m=[5, 4, 0], margin_m=0.5)
+        random_trajectory(
+            np.random.default_rng(5), 10, 30.0, bounds_min_m=[0, 0, -1], bounds_max_m=[5, 4, 0], margin_m=0.5
+        )
 
 
 def test_waypoint_trajectory_follows_path() -> None:
@@ -225,7 +229,9 @@ def test_rendered_frames_give_back_the_true_motion_by_pnp(room: RoomScene) -> No
     uv_b = np.array([kb[m.trainIdx].pt for m in matches])
     z_m = da[np.round(uv_a[:, 1]).astype(int), np.round(uv_a[:, 0]).astype(int)] / 1000.0
     K = QVGA.K
-    p_a = np.column_stack([(uv_a[:, 0] - K[0, 2]) * z_m / K[0, 0], (uv_a[:, 1] - K[1, 2]) * z_m / K[1, 1], z_m])
+    p_a = np.column_stack(
+        [(uv_a[:, 0] - K[0, 2]) * z_m / K[0, 0], (uv_a[:, 1] - K[1, 2]) * z_m / K[1, 1], z_m]
+    )
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(p_a, uv_b, K, None, reprojectionError=2.0)
     assert ok and len(inliers) > 50
     T_b_a = np.eye(4)

@@ -17,13 +17,34 @@ from flightd.vo.poses import compose, relative_pose
 
 REPO = Path(__file__).resolve().parents[3]
 # A small room with coarse texels keeps the texture bake well under a second.
-TINY = ["--sequences", "2", "--frames", "20", "--width", "160", "--height", "120", "--room", "4,3,2.5",
-        "--texel-mm", "10", "--crates", "1", "--pillars", "0", "--no-progress"]
+TINY = [
+    "--sequences",
+    "2",
+    "--frames",
+    "20",
+    "--width",
+    "160",
+    "--height",
+    "120",
+    "--room",
+    "4,3,2.5",
+    "--texel-mm",
+    "10",
+    "--crates",
+    "1",
+    "--pillars",
+    "0",
+    "--no-progress",
+]
 
 
 def _run(tool: str, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, str(REPO / "tools" / tool), *args], capture_output=True, text=True, timeout=120, cwd=REPO
+        [sys.executable, str(REPO / "tools" / tool), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
     )
 
 
@@ -64,14 +85,39 @@ def test_make_dataset_is_deterministic(tiny_root: tuple[Path, dict[str, Any]], t
         np.testing.assert_array_equal(a[2].color, b[2].color)
 
 
-def test_augment_writes_index_and_materialises(tiny_root: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+def test_augment_writes_index_and_materialises(
+    tiny_root: tuple[Path, dict[str, Any]], tmp_path: Path
+) -> None:
     root, _ = tiny_root
     index = tmp_path / "idx.jsonl"
     out = tmp_path / "aug"
     proc = _run(
-        "augment_vo_dataset.py", str(root), "--method", "both", "--out", str(index), "--materialise", str(out),
-        "--seed", "1", "--min-len", "10", "--delete-min", "2", "--delete-max", "5", "--rounds", "3",
-        "--window-min", "6", "--window-max", "6", "--stride", "5", "--json", "--no-progress",
+        "augment_vo_dataset.py",
+        str(root),
+        "--method",
+        "both",
+        "--out",
+        str(index),
+        "--materialise",
+        str(out),
+        "--seed",
+        "1",
+        "--min-len",
+        "10",
+        "--delete-min",
+        "2",
+        "--delete-max",
+        "5",
+        "--rounds",
+        "3",
+        "--window-min",
+        "6",
+        "--window-max",
+        "6",
+        "--stride",
+        "5",
+        "--json",
+        "--no-progress",
     )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
@@ -81,7 +127,11 @@ def test_augment_writes_index_and_materialises(tiny_root: tuple[Path, dict[str, 
     assert [s.method for s in samples].count("mbda") == 3
     by_method = {r["method"]: r for r in summary["speed_table"]}
     assert by_method["mbda"]["n_samples"] == 3 and by_method["sliding"]["n_samples"] == 3
-    assert by_method["all"]["speed_min_mps"] <= by_method["all"]["speed_median_mps"] <= by_method["all"]["speed_max_mps"]
+    assert (
+        by_method["all"]["speed_min_mps"]
+        <= by_method["all"]["speed_median_mps"]
+        <= by_method["all"]["speed_max_mps"]
+    )
 
     splits = read_splits(out)
     assert len(splits["train"]) == 6 and len(splits["test"]) == 1
@@ -113,8 +163,23 @@ def test_augment_sliding_start_end(tiny_root: tuple[Path, dict[str, Any]], tmp_p
     root, _ = tiny_root
     index = tmp_path / "s.jsonl"
     proc = _run(
-        "augment_vo_dataset.py", str(root), "--method", "sliding", "--start", "3", "--end", "-2",
-        "--window-min", "5", "--window-max", "5", "--stride", "4", "--out", str(index), "--no-progress",
+        "augment_vo_dataset.py",
+        str(root),
+        "--method",
+        "sliding",
+        "--start",
+        "3",
+        "--end",
+        "-2",
+        "--window-min",
+        "5",
+        "--window-max",
+        "5",
+        "--stride",
+        "4",
+        "--out",
+        str(index),
+        "--no-progress",
     )
     assert proc.returncode == 0, proc.stderr
     # 20 frames, windows inside [3, 18): starts 3, 7, 11

@@ -25,17 +25,32 @@ def flight(n: int) -> np.ndarray:
     T[:, 3, 3] = 1.0
     for k in range(n):
         t = k / FPS
-        T[k, :3, :3] = exp_so3(np.array([0.1 * math.sin(1.1 * t), 0.1 * math.sin(0.7 * t + 1), 0.5 * math.sin(0.4 * t)]))
+        T[k, :3, :3] = exp_so3(
+            np.array([0.1 * math.sin(1.1 * t), 0.1 * math.sin(0.7 * t + 1), 0.5 * math.sin(0.4 * t)])
+        )
         T[k, :3, 3] = [math.sin(0.5 * t), 0.5 * math.cos(0.6 * t), -1.5 + 0.2 * math.sin(t)]
     return T
 
 
-def run(ukf: VisualInertialUkf, imu: ImuTrack, T_wb: np.ndarray, rng: np.random.Generator,
-        sig_t_m: float, sig_r_rad: float, start: int = 0) -> dict[str, list[float]]:
+def run(
+    ukf: VisualInertialUkf,
+    imu: ImuTrack,
+    T_wb: np.ndarray,
+    rng: np.random.Generator,
+    sig_t_m: float,
+    sig_r_rad: float,
+    start: int = 0,
+) -> dict[str, list[float]]:
     """Feed IMU and noisy relative camera motions frame by frame; collect errors and health."""
     T_wc = T_wb @ T_BC
     cov = np.diag([sig_t_m**2] * 3 + [sig_r_rad**2] * 3)
-    out: dict[str, list[float]] = {"pos_err_m": [], "rel_rot_err_deg": [], "vo_rot_err_deg": [], "min_eig": [], "qnorm": []}
+    out: dict[str, list[float]] = {
+        "pos_err_m": [],
+        "rel_rot_err_deg": [],
+        "vo_rot_err_deg": [],
+        "min_eig": [],
+        "qnorm": [],
+    }
     t_now = start / FPS
     for k in range(start + 1, len(T_wb)):
         t_k = k / FPS
@@ -62,8 +77,14 @@ def test_fuses_imu_and_relative_odometry_to_a_consistent_estimate() -> None:
     # Given 5 s of flight, a biased noisy IMU and 1 mm / 0.02° relative odometry,
     rng = np.random.default_rng(1)
     T_wb = flight(150)
-    imu = imu_from_poses(T_wb, FPS, RATE_HZ, rng, gyro_bias_radps=np.array([0.003, -0.002, 0.001]),
-                         accel_bias_mps2=np.array([0.05, -0.03, 0.02]))
+    imu = imu_from_poses(
+        T_wb,
+        FPS,
+        RATE_HZ,
+        rng,
+        gyro_bias_radps=np.array([0.003, -0.002, 0.001]),
+        accel_bias_mps2=np.array([0.05, -0.03, 0.02]),
+    )
     ukf = VisualInertialUkf(T_BC)
     ukf.initialize(T_wb[0], imu.v_world_mps[0])
     # When the filter runs,
@@ -170,7 +191,10 @@ finite = st.floats(-1.0, 1.0, allow_nan=False)
     rotvec=st.tuples(finite, finite, finite),
 )
 def test_orientation_stays_a_unit_quaternion_and_covariance_psd(
-    gyro: list[tuple[float, float, float]], accel_scale: float, dt_s: float, rotvec: tuple[float, float, float]
+    gyro: list[tuple[float, float, float]],
+    accel_scale: float,
+    dt_s: float,
+    rotvec: tuple[float, float, float],
 ) -> None:
     # Given any attitude and any sequence of (up to 3 rad/s) rates and accelerations,
     T0 = np.eye(4)

@@ -31,8 +31,15 @@ def output(**kw) -> VioOutput:
     cov[0, 1] = cov[1, 0] = 7e-5
     q = quat_from_euler(0.0, 0.0, math.pi / 2)  # heading east
     base = dict(
-        t_s=12.345678, p_m=(1.0, 2.0, -1.5), v_mps=(0.5, 0.0, 0.0), q_wxyz=tuple(q), w_frd_radps=(0.0, 0.0, 0.1),
-        pose_cov_6x6=cov, vel_cov_3x3=np.diag([1e-3, 2e-3, 3e-3]), vo_ok=True, reset_counter=3,
+        t_s=12.345678,
+        p_m=(1.0, 2.0, -1.5),
+        v_mps=(0.5, 0.0, 0.0),
+        q_wxyz=tuple(q),
+        w_frd_radps=(0.0, 0.0, 0.1),
+        pose_cov_6x6=cov,
+        vel_cov_3x3=np.diag([1e-3, 2e-3, 3e-3]),
+        vo_ok=True,
+        reset_counter=3,
     )
     base.update(kw)
     return VioOutput(**base)  # type: ignore[arg-type]
@@ -105,7 +112,9 @@ def test_core_tracks_a_rendered_flight_with_its_imu(scene):
     for k, T in enumerate(T_wb):
         t_k = k / 30.0
         while i_imu < len(imu.t_s) and imu.t_s[i_imu] + imu.dt_s <= t_k + 0.02:  # IMU runs ahead of frames
-            core.add_imu(Imu(imu.t_s[i_imu] + imu.dt_s, tuple(imu.accel_mps2[i_imu]), tuple(imu.gyro_radps[i_imu])))
+            core.add_imu(
+                Imu(imu.t_s[i_imu] + imu.dt_s, tuple(imu.accel_mps2[i_imu]), tuple(imu.gyro_radps[i_imu]))
+            )
             i_imu += 1
         color, depth = scene.render(T @ T_body_cam_forward(), core._intrinsics(INTR))
         out = core.process(RgbdCapture(t_k, k, color, depth, INTR))
