@@ -370,9 +370,8 @@ class SimRgbdClient(RgbdSourceBase):
         if parts is None or not (isinstance(k, list) and len(k) == 6):
             self.rgbd.rejected += 1
             return False
-        return self.deliver_rgbd(
-            f.frame_id, f.t_s, parts[0], parts[1], (int(k[0]), int(k[1]), *map(float, k[2:]))
-        )  # type: ignore[arg-type]
+        size_and_k = (int(k[0]), int(k[1]), *map(float, k[2:]))
+        return self.deliver_rgbd(f.frame_id, f.t_s, parts[0], parts[1], size_and_k)  # type: ignore[arg-type]
 
     def _connected(self) -> FrameDecoder:
         self.connects += 1
