@@ -30,7 +30,8 @@ States (DESIGN.md "Mission state machine", thesis 4.3 and the task state machine
 
   any state ──► ABORT   operator abort: from every state;
                         link lost, stale odometry, limits exceeded: from every state but IDLE;
-                        target lost for target_lost_timeout_s: from ALIGN, APPROACH, CONTACT, HOLD;
+                        target lost for target_lost_timeout_s: from ALIGN, APPROACH, CONTACT, and
+                        HOLD unless the tip is seated;
                         acquire_timeout_s without a target: from ACQUIRE
   ABORT ── operator engage (all health flags good) ──► ACQUIRE
 
@@ -482,7 +483,10 @@ class MissionCore:
                 self._abort(t, *fault)
 
         usable = self._usable(inp)
-        if usable or self.state not in TARGET_STATES:
+        # Seated in HOLD, the hole holds the tip sideways and the camera may no longer see the hole
+        # round it (the ONNX detector loses it there): a lost estimate is no reason to back off.
+        seated_hold = self.state is S.HOLD and self._seated(inp)
+        if usable or self.state not in TARGET_STATES or seated_hold:
             self._unusable_since = None
         elif self._unusable_since is None:
             self._unusable_since = t

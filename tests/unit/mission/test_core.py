@@ -178,7 +178,9 @@ def aborts_in(state: MissionState, reason: AbortReason) -> bool:
     if reason is AbortReason.OPERATOR:
         return True
     if reason is AbortReason.TARGET_LOST:
-        return state in TARGET_STATES
+        # Seated in HOLD (and in CONTACT, which the synthetic tip confirms into HOLD within the
+        # timeout) a lost estimate does not abort: the hole holds the tip.
+        return state in TARGET_STATES - {S.CONTACT, S.HOLD}
     return state in MONITORED_STATES
 
 
@@ -255,6 +257,35 @@ def test_acquire_times_out_into_abort() -> None:
     out = sim.run_until(S.ABORT, timeout_s=CFG.acquire_timeout_s + 1.0)
     assert out.abort_reason is AbortReason.ACQUIRE_TIMEOUT
     assert out.t_s >= CFG.acquire_timeout_s
+
+
+def test_seated_hold_completes_without_a_target_estimate() -> None:
+    # Given: the tip seated in HOLD
+    sim = Sim()
+    sim.drive_to(S.HOLD)
+    # When: the detector loses the hole round the tip for the rest of the hold (ONNX at contact)
+    out = sim.run_until(
+        S.RETREAT,
+        timeout_s=CFG.hold_duration_s + 5.0,
+        target_valid=False,
+        target_state=TargetState.RECENTLY_LOST,
+    )
+    # Then: the hold runs its full time and the mission retreats, never aborting
+    assert out.state is S.RETREAT
+    assert S.ABORT not in states_in_order(sim.log)
+
+
+def test_unseated_hold_still_aborts_when_the_target_is_lost() -> None:
+    # Given: HOLD, then the tip leaves the wall (contact lost) while the estimate is gone too
+    sim = Sim()
+    sim.drive_to(S.HOLD)
+    lost = {"target_valid": False, "target_state": TargetState.RECENTLY_LOST}
+    out = sim.run_until(
+        S.ABORT, timeout_s=10.0, freeze_plant=True, wall_distance_m=0.5, contact=False, **lost
+    )
+    # Then: contact loss sends it back to APPROACH, where the lost target aborts
+    assert out.abort_reason is AbortReason.TARGET_LOST
+    assert S.APPROACH in states_in_order(sim.log)
 
 
 def test_short_target_gap_pauses_instead_of_aborting() -> None:
