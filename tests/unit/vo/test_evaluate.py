@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import sys
@@ -16,7 +15,8 @@ from flightd.vo.dataset import SEVEN_SCENES
 from flightd.vo.evaluate import EvalConfig, progress_total, run_evaluation
 from flightd.vo.flightsim import FlightConfig, PathReference, fly_path, path_deviation_m, square_path
 
-TOOLS = Path(__file__).resolve().parents[3] / "tools"
+from ..tool_loader import load_tool
+
 SMALL = SEVEN_SCENES.scaled(0.25)  # 160x120: rendering and odometry in a few ms per frame
 ROOM = (4.0, 4.0, 2.5)
 TINY_FLIGHT = FlightConfig(
@@ -32,12 +32,7 @@ TINY_FLIGHT = FlightConfig(
 
 
 def _tool(name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(f"_vo_tool_{name}", TOOLS / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool(name, f"_vo_tool_{name}")
 
 
 def test_path_reference_stops_at_corners_and_follows_the_square() -> None:
