@@ -67,16 +67,22 @@ def camera_pose(rig: RigExtrinsics, s: Snapshot) -> tuple[np.ndarray, np.ndarray
 
 class FrameServer:
     """A TCP server the simulator's frame streams share: clients connect and only listen (they send
-    nothing; EOF means they left); `close()` drops them and the render pool. Subclasses set `cfg`
-    (with a `port`), `host`, `_pool`, `_clients`, `_server`, `port` and `client_label`."""
+    nothing; EOF means they left); `broadcast` sends a frame to each client that keeps up; `close()`
+    drops them and the render pool. Subclasses render; they count `rendered` and `dropped` (busy)."""
 
-    cfg: Any
-    host: str
-    _pool: ThreadPoolExecutor
-    _clients: set[asyncio.StreamWriter]
-    _server: asyncio.Server | None
-    port: int
     client_label = "sensor client connected"
+    max_client_buffer_bytes = MAX_CLIENT_BUFFER_BYTES
+
+    def __init__(self, cfg: Any, host: str, pool_name: str) -> None:
+        self.cfg = cfg  # with a `port`
+        self.host = host
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix=pool_name)
+        self.rendered = 0
+        self.dropped = 0
+        self.client_drops = 0
+        self._clients: set[asyncio.StreamWriter] = set()
+        self._server: asyncio.Server | None = None
+        self.port = 0
 
     async def start(self) -> None:
         self._server = await asyncio.start_server(self._on_client, self.host, self.cfg.port)
@@ -100,27 +106,36 @@ class FrameServer:
             self._clients.discard(writer)
             writer.close()
 
+    def broadcast(self, bufs: Any) -> None:
+        """One encoded frame to every client; one whose queue is this full is skipped (counted)."""
+        for w in list(self._clients):
+            if w.transport.get_write_buffer_size() > self.max_client_buffer_bytes:
+                self.client_drops += 1
+                continue
+            w.writelines(bufs)
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "rendered": self.rendered,
+            "dropped_busy": self.dropped,
+            "dropped_slow_client": self.client_drops,
+            "clients": len(self._clients),
+            "port": self.port,
+        }
+
 
 class SensorStreamer(FrameServer):
     def __init__(
         self, scene: Scene, rig: RigExtrinsics, config: SensorStreamConfig, host: str = "127.0.0.1"
     ) -> None:
+        super().__init__(config, host, "render")
         self.scene = scene
         self.rig = rig
-        self.cfg = config
-        self.host = host
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="render")
         self._pending: Future[list[tuple[FrameKind, int, float, np.ndarray, dict[str, Any]]]] | None = None
         self._next_cam_s = 0.0
         self._next_tof_s = 0.0
         self._cam_id = 0
         self._tof_id = 0
-        self.rendered = 0
-        self.dropped = 0
-        self.client_drops = 0
-        self._clients: set[asyncio.StreamWriter] = set()
-        self._server: asyncio.Server | None = None
-        self.port = 0
 
     def tick(self, t_s: float, vehicle: Any, tilt_rad: float) -> None:
         """Called every physics step with the TRUE state; schedules renders that are due."""
@@ -174,21 +189,7 @@ class SensorStreamer(FrameServer):
             return
         self.rendered += len(frames)
         for kind, fid, t_s, arr, extra in frames:
-            bufs = encode_frame(kind, fid, t_s, arr, extra)
-            for w in list(self._clients):
-                if w.transport.get_write_buffer_size() > MAX_CLIENT_BUFFER_BYTES:
-                    self.client_drops += 1
-                    continue
-                w.writelines(bufs)
-
-    def status(self) -> dict[str, Any]:
-        return {
-            "rendered": self.rendered,
-            "dropped_busy": self.dropped,
-            "dropped_slow_client": self.client_drops,
-            "clients": len(self._clients),
-            "port": self.port,
-        }
+            self.broadcast(encode_frame(kind, fid, t_s, arr, extra))
 
 
 def _truth_dict(truth: Any) -> dict[str, Any]:

@@ -14,8 +14,7 @@ whose origin sits at `room_origin_ned_m` in the sim's NED (same axes), so
 
 from __future__ import annotations
 
-import asyncio
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -87,29 +86,22 @@ class VoCameraStreamer(FrameServer):
     """Renders the room from the true pose at camera rate and serves it to TCP clients."""
 
     client_label = "vo camera client connected"
+    max_client_buffer_bytes = MAX_CLIENT_BUFFER_BYTES
 
     def __init__(self, cfg: VoCameraConfig, seed: int, host: str = "127.0.0.1") -> None:
         from flightd.vo.dataset import Intrinsics
         from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward
 
-        self.cfg = cfg
-        self.host = host
+        super().__init__(cfg, host, "vo-render")
         self.intrinsics = Intrinsics(cfg.width, cfg.height, cfg.fx, cfg.fy, cfg.cx, cfg.cy)
         self.scene = RoomScene(cfg.room_seed, size_m=cfg.room_size_m, n_crates=cfg.n_crates, n_pillars=0)
         self.noise = DepthNoise(seed, cfg.depth_sigma_mm_at_1m, cfg.depth_invalid_fraction)
         self.T_body_cam = T_body_cam_forward()
         self.T_body_cam[:3, 3] = cfg.camera_offset_frd_m
         self.T_room_ned = make_T(np.eye(3), -np.asarray(cfg.room_origin_ned_m, dtype=np.float64))
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vo-render")
         self._pending: Future[tuple[_Snap, np.ndarray]] | None = None
         self._next_s = 0.0
         self._frame_id = 0
-        self.rendered = 0
-        self.dropped = 0
-        self.client_drops = 0
-        self._clients: set[asyncio.StreamWriter] = set()
-        self._server: asyncio.Server | None = None
-        self.port = 0
 
     def T_room_cam(self, p_ned_m: Any, q_wxyz: Any) -> np.ndarray:
         return self.T_room_ned @ make_T(rot_from_quat(tuple(q_wxyz)), p_ned_m) @ self.T_body_cam
@@ -159,18 +151,4 @@ class VoCameraStreamer(FrameServer):
                 self.cfg.cy,
             ]
         }
-        bufs = encode_frame(FrameKind.RGBD, snap.frame_id, snap.t_s, arr, extra)
-        for w in list(self._clients):
-            if w.transport.get_write_buffer_size() > MAX_CLIENT_BUFFER_BYTES:
-                self.client_drops += 1
-                continue
-            w.writelines(bufs)
-
-    def status(self) -> dict[str, Any]:
-        return {
-            "rendered": self.rendered,
-            "dropped_busy": self.dropped,
-            "dropped_slow_client": self.client_drops,
-            "clients": len(self._clients),
-            "port": self.port,
-        }
+        self.broadcast(encode_frame(FrameKind.RGBD, snap.frame_id, snap.t_s, arr, extra))
