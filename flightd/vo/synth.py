@@ -26,9 +26,9 @@ mip-map: nothing in the texture is finer than the pixel footprint at that range.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import cast
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -207,41 +207,23 @@ class RoomScene:
         return tuple(out)
 
     def _build_faces(self) -> None:
-        lo, hi = self.room_min_m, self.room_max_m
-        tex = self.texel_m
-        for axis in range(3):
-            u, v = _INPLANE[axis]
-            for side in (0, 1):
-                self._faces.append(
-                    _Face(
-                        axis,
-                        u,
-                        v,
-                        lo[u],
-                        lo[v],
-                        _px(hi[u] - lo[u], tex),
-                        _px(hi[v] - lo[v], tex),
-                        _ROOM_BRIGHTNESS[(axis, side)],
-                    )
-                )
+        self._faces.extend(
+            _box_faces(
+                self.room_min_m,
+                self.room_max_m,
+                self.texel_m,
+                lambda axis, side: _ROOM_BRIGHTNESS[(axis, side)],
+            )
+        )
         for b in self.boxes:
-            blo, bhi = np.asarray(b.min_m), np.asarray(b.max_m)
-            for axis in range(3):
-                u, v = _INPLANE[axis]
-                for side in (0, 1):
-                    bright = 0.95 if axis == 2 else 0.7 + 0.08 * (axis + side)
-                    self._faces.append(
-                        _Face(
-                            axis,
-                            u,
-                            v,
-                            blo[u],
-                            blo[v],
-                            _px(bhi[u] - blo[u], tex),
-                            _px(bhi[v] - blo[v], tex),
-                            bright,
-                        )
-                    )
+            self._faces.extend(
+                _box_faces(
+                    b.min_m,
+                    b.max_m,
+                    self.texel_m,
+                    lambda axis, side: 0.95 if axis == 2 else 0.7 + 0.08 * (axis + side),
+                )
+            )
 
     @property
     def texel_m(self) -> float:
@@ -419,6 +401,18 @@ class RoomScene:
 
 def _px(length_m: float, texel_m: float) -> int:
     return max(2, math.ceil(length_m / texel_m))
+
+
+def _box_faces(lo_m: Any, hi_m: Any, texel_m: float, brightness: Callable[[int, int], float]) -> list[_Face]:
+    """The six axis-aligned faces of the box [lo_m, hi_m], each textured from its low corner."""
+    lo, hi = np.asarray(lo_m), np.asarray(hi_m)
+    faces = []
+    for axis in range(3):
+        u, v = _INPLANE[axis]
+        for side in (0, 1):
+            w_px, h_px = _px(hi[u] - lo[u], texel_m), _px(hi[v] - lo[v], texel_m)
+            faces.append(_Face(axis, u, v, lo[u], lo[v], w_px, h_px, brightness(axis, side)))
+    return faces
 
 
 def _boxes_apart(a: Box, b: Box, gap_m: float) -> bool:
