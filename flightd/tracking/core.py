@@ -380,6 +380,15 @@ def rot9(q: Quat) -> tuple[float, ...]:
     )  # fmt: skip
 
 
+def _rot_t(r: tuple[float, ...], x: float, y: float, z: float) -> Vec3:
+    """R^T (x, y, z) for R as rot9 gives it: a world vector in the body frame."""
+    return (
+        r[0] * x + r[3] * y + r[6] * z,
+        r[1] * x + r[4] * y + r[7] * z,
+        r[2] * x + r[5] * y + r[8] * z,
+    )
+
+
 def _nlerp(q0: Quat, q1: Quat, s: float) -> Quat:
     # Normalised linear interpolation on the shorter arc: between two odometry samples (<= 0.1 s,
     # a few degrees) it differs from slerp by far less than the attitude's own noise.
@@ -1089,10 +1098,7 @@ class TargetTracker:
         self._n["confirming_points"] += len(taken_det)
         self._n["extra_points"] += sum(in_gate) - len(taken_det)
         if taken_det:
-            self._next_expiry_t_s = min(
-                (tr.last_hit_t_s + self.cfg.confirm_timeout_s for tr in self._tracks.values()),
-                default=math.inf,
-            )
+            self._refresh_expiry()
         return in_gate
 
     def _confirm(self, tr: _Track, t_c: float, z: Vec3, r_m2: float) -> None:
@@ -1210,25 +1216,22 @@ class TargetTracker:
             return
         for tid in [tid for tid, tr in self._tracks.items() if t_s - tr.last_hit_t_s > cfg.confirm_timeout_s]:
             self._drop(tid, ResetReason.CONFIRM_TIMEOUT)
-        self._next_expiry_t_s = min(
-            (tr.last_hit_t_s + cfg.confirm_timeout_s for tr in self._tracks.values()), default=math.inf
-        )
+        self._refresh_expiry()
         self._reselect()
+
+    def _refresh_expiry(self) -> None:
+        self._next_expiry_t_s = min(
+            (tr.last_hit_t_s + self.cfg.confirm_timeout_s for tr in self._tracks.values()), default=math.inf
+        )
 
     def _check_fov(self, t_s: float, pose: _Pose) -> None:
         """The field-of-view timeout, at the camera rate (every frame, with or without detections)."""
         if self._cam is None or not self._tracks:
             return
-        r, t_wc = self._cam_in_world(pose)
+        r = rot9(pose.q_world_body)
         gone = []
         for tid, tr in self._tracks.items():
-            dx, dy, dz = tr.p[0] - t_wc[0], tr.p[1] - t_wc[1], tr.p[2] - t_wc[2]
-            c = (  # R_wc^T (p - t_wc)
-                r[0] * dx + r[3] * dy + r[6] * dz,
-                r[1] * dx + r[4] * dy + r[7] * dz,
-                r[2] * dx + r[5] * dy + r[8] * dz,
-            )
-            if self._in_fov(c):
+            if self._in_fov(self._p_cam(self._p_body(tr.p, pose, r))):
                 if t_s > tr.last_in_fov_t_s:
                     tr.last_in_fov_t_s = t_s
             elif t_s - tr.last_in_fov_t_s > self.cfg.fov_timeout_s:
@@ -1299,9 +1302,10 @@ class TargetTracker:
             pose = self._poses.at(self._t_s)
             if pose is not None and self._cam is not None:
                 ax, ay, az = self._aim
+                r = rot9(pose.q_world_body)
                 off: dict[int, float] = {}
                 for tr in confirmed:
-                    c = self._p_cam(self._p_body(tr.p, pose))
+                    c = self._p_cam(self._p_body(tr.p, pose, r))
                     norm = max(math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), 1e-9)
                     off[tr.track_id] = math.acos(
                         max(-1.0, min(1.0, (c[0] * ax + c[1] * ay + c[2] * az) / norm))
@@ -1328,16 +1332,10 @@ class TargetTracker:
         return TargetState.RECENTLY_LOST if self._ever_found else TargetState.NEVER_SEEN
 
     @staticmethod
-    def _p_body(p_w: Vec3, pose: _Pose) -> Vec3:
-        """Eq. (1): p_body = R^T (p_W - p_world_body)."""
-        r = rot9(pose.q_world_body)
+    def _p_body(p_w: Vec3, pose: _Pose, r: tuple[float, ...]) -> Vec3:
+        """Eq. (1): p_body = R^T (p_W - p_world_body), r = rot9 of the pose's attitude."""
         o = pose.p_world_m
-        dx, dy, dz = p_w[0] - o[0], p_w[1] - o[1], p_w[2] - o[2]
-        return (
-            r[0] * dx + r[3] * dy + r[6] * dz,
-            r[1] * dx + r[4] * dy + r[7] * dz,
-            r[2] * dx + r[5] * dy + r[8] * dz,
-        )
+        return _rot_t(r, p_w[0] - o[0], p_w[1] - o[1], p_w[2] - o[2])
 
     def _p_cam(self, b: Vec3) -> Vec3:
         c = self._cam
@@ -1355,15 +1353,10 @@ class TargetTracker:
     def _estimate(self, tr: _Track, t_s: float, pose: _Pose) -> TrackEstimate:
         # Plain floats throughout: this runs on every odometry sample.
         r = rot9(pose.q_world_body)
-        o, v, w = pose.p_world_m, pose.v_world_mps, pose.w_frd_radps
+        v, w = pose.v_world_mps, pose.w_frd_radps
         p = tr.p
-        dx, dy, dz = p[0] - o[0], p[1] - o[1], p[2] - o[2]
-        bx = r[0] * dx + r[3] * dy + r[6] * dz  # eq. (1)
-        by = r[1] * dx + r[4] * dy + r[7] * dz
-        bz = r[2] * dx + r[5] * dy + r[8] * dz
-        vbx = r[0] * v[0] + r[3] * v[1] + r[6] * v[2]
-        vby = r[1] * v[0] + r[4] * v[1] + r[7] * v[2]
-        vbz = r[2] * v[0] + r[5] * v[1] + r[8] * v[2]
+        bx, by, bz = self._p_body(p, pose, r)
+        vbx, vby, vbz = _rot_t(r, v[0], v[1], v[2])
         # eq. (2): -v_body - w x p_body
         v_app = (
             -vbx - (w[1] * bz - w[2] * by),
