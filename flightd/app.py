@@ -118,6 +118,7 @@ def core_config(profile: Profile) -> CoreConfig:
         auto_engage=c.auto_engage,
         max_offset_m=c.limits.max_offset_m,
         ref_accel_mps2=c.ref_accel_mps2,
+        resume_after_loss_s=c.resume_after_loss_s,
     )
 
 

@@ -129,6 +129,13 @@ class ControlSection:
     )
     setpoint_rate_hz: float = param(50.0, "Hz", 2.0, 500.0, "setpoint stream rate (PX4 needs > 2 Hz)")
     odometry_timeout_s: float = param(0.2, "s", 0.01, 5.0, "odometry older than this commands a hold")
+    resume_after_loss_s: float = param(
+        1.0,
+        "s",
+        0.0,
+        30.0,
+        "a mission held on stale odometry backs off and resumes after this long of fresh odometry (0: never)",
+    )
     offboard_entry_s: float = param(0.5, "s", 0.1, 10.0, "setpoints streamed before asking for offboard")
     request_retry_s: float = param(1.0, "s", 0.2, 10.0, "arm / mode requests repeated this often")
     auto_engage: bool = param(False, doc="arm, enter offboard and start the plan without an operator")

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flightd.control.core import ODOMETRY_STALE_REASON
 from flightd.link.codec import MavCodec, mavlink
 from flightd.link.modes import MAV_MODE_FLAG_SAFETY_ARMED, px4_mode_name
 from flightd.link.transport import UdpTransport
@@ -341,20 +342,32 @@ async def watch_flight(
     timeout_s: float,
     on_tick: Callable[[], str | None] | None = None,
     poll_s: float = 0.1,
+    stale_hold_grace_s: float = 20.0,
 ) -> str:
     """Poll a flight until the plan is done and the vehicle disarmed; returns why it stopped early
-    ("" when it finished): a control hold, the daemon exiting, `on_tick`'s reason (it also prints
+    ("" when it finished): a control hold (one on stale odometry only once it has not resumed
+    within `stale_hold_grace_s`), the daemon exiting, `on_tick`'s reason (it also prints
     progress), or the timeout."""
     deadline = time.monotonic() + timeout_s
+    stale_hold: tuple[int, float] | None = None  # (index of the state, when first seen)
     while time.monotonic() < deadline:
         if on_tick is not None and (why := on_tick()):
             return why
         states = daemon.find("control state")
         if any(d.get("mode") == "done" for d in states) and not gcs.armed and gcs.heartbeats > 0:
             return ""
-        holds = [d for d in states if d.get("mode") == "hold"]
-        if holds:
-            return f"control hold: {holds[0].get('reason', '')}"
+        if states and states[-1].get("mode") == "hold":
+            reason = str(states[-1].get("reason", ""))
+            if reason != ODOMETRY_STALE_REASON:
+                return f"control hold: {reason}"
+            # A mission held on stale odometry resumes by itself once odometry is back: only a
+            # hold that lasts is the end of the flight.
+            if stale_hold is None or stale_hold[0] != len(states):
+                stale_hold = (len(states), time.monotonic())
+            elif time.monotonic() - stale_hold[1] > stale_hold_grace_s:
+                return f"control hold: {reason} (not resumed within {stale_hold_grace_s:g} s)"
+        else:
+            stale_hold = None
         if daemon.proc.returncode is not None:
             return f"daemon exited with {daemon.proc.returncode}"
         await asyncio.sleep(poll_s)

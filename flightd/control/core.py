@@ -42,7 +42,7 @@ from flightd.control.limits import Limits, clamp_norm, enforce
 from flightd.control.plan import PlanRunner, PlanStep
 from flightd.geometry import is_finite_vec, quat_from_yaw, yaw_from_quat
 from flightd.mission.controller import ControllerOutput, MissionController
-from flightd.mission.core import MissionCommand, MissionCommandKind, MissionState
+from flightd.mission.core import RETRY_STATES, MissionCommand, MissionCommandKind, MissionState
 from flightd.msgs import (
     ZERO3,
     ControlMode,
@@ -98,6 +98,9 @@ class CoreConfig:
     # The autopilot leaves the ground only by its own takeoff command and drops it for any setpoint
     # (ArduCopter GUIDED): a takeoff step from the ground is then the autopilot's climb.
     takeoff_by_autopilot: bool = False
+    # A mission interrupted by stale odometry resumes into its recovery (back off, retry) once
+    # odometry has been fresh this long with the vehicle still offboard and armed; 0: never.
+    resume_after_loss_s: float = 1.0
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -202,6 +205,8 @@ class ControlCore:
         self.mission = mission
         self._mission_cmds: list[MissionCommand] = []
         self._mission_running = False  # a mission plan step is being flown (ACTIVE)
+        self._mission_suspended = False  # held on stale odometry; the mission waits in RECOVER
+        self._fresh_since: float | None = None  # odometry fresh again since (while suspended)
         self.manual_rate_mps = 0.0
         self._last_mission_out: ControllerOutput | None = None
         self.mode = ControlMode.IDLE
@@ -348,7 +353,7 @@ class ControlCore:
         if watch_loss and not link_ok:
             changed |= self._enter_loss_hold("autopilot link lost")
         elif watch_loss and fresh is None:
-            changed |= self._enter_loss_hold("odometry stale")
+            changed |= self._enter_loss_hold(ODOMETRY_STALE_REASON)
         elif self.mode is ControlMode.ACTIVE and not offboard:
             mode = vehicle.mode if vehicle is not None else "unknown"
             changed |= self._enter_hold(f"autopilot left offboard (now {mode})", fresh)
@@ -392,11 +397,21 @@ class ControlCore:
         sp: Setpoint | None = None
         mission_out: ControllerOutput | None = None
         if self._mission_running and self.mode is not ControlMode.ACTIVE and self.mission is not None:
-            # Left ACTIVE mid-mission (stale odometry, link, operator hold): the mission aborts, so a
-            # resume starts from ACQUIRE at the standoff, never half-way into an approach.
-            self.mission.abort(t_s, self.reason, link_ok, fresh is not None)
-            self._mission_running = False
-            changed = True
+            if link_ok and self._may_suspend_mission():
+                # Stale odometry is transient (a starved machine, a short estimator gap): the
+                # mission backs off into RECOVER and the core resumes it once odometry is back.
+                if not self._mission_suspended:
+                    self.mission.suspend(t_s, self.reason)
+                    self._mission_suspended, self._fresh_since = True, None
+                    changed = True
+                changed |= self._resume_mission(t_s, fresh, link_ok, offboard and armed)
+            else:
+                # Left ACTIVE mid-mission otherwise (link, operator, divergence; the link lost
+                # while waiting out stale odometry): the mission aborts,
+                # so a resume starts from ACQUIRE at the standoff, never half-way into an approach.
+                self.mission.abort(t_s, self.reason, link_ok, fresh is not None)
+                self._mission_running = self._mission_suspended = False
+                changed = True
         climbing = False  # the autopilot flies its own takeoff: no setpoint may interrupt it
         if self.mode is ControlMode.ACTIVE and fresh is not None and self.cfg.takeoff_by_autopilot:
             climbing, failed = self._autopilot_takeoff(t_s, fresh, vehicle, requests)
@@ -580,6 +595,30 @@ class ControlCore:
             self.hold_yaw = yaw_from_quat(fresh.q_wxyz)
         return out.setpoint, out
 
+    def _may_suspend_mission(self) -> bool:
+        """Only a loss hold for stale odometry, in a mission attempt (or its recovery), waits to
+        resume; any other hold, or one whose reason changed (operator, link), is final."""
+        if self.cfg.resume_after_loss_s <= 0.0 or self.mode is not ControlMode.HOLD:
+            return False
+        if self.reason != ODOMETRY_STALE_REASON:
+            return False
+        assert self.mission is not None
+        return self._mission_suspended or self.mission.core.state in RESUMABLE_MISSION_STATES
+
+    def _resume_mission(self, t_s: float, fresh: Odometry | None, link_ok: bool, flying: bool) -> bool:
+        if fresh is None or not link_ok or not flying or self._reanchor_on_fresh:
+            self._fresh_since = None
+            return False
+        if self._fresh_since is None:
+            self._fresh_since = t_s
+        back_s = t_s - self._fresh_since
+        if back_s < self.cfg.resume_after_loss_s:
+            return False
+        assert self.mission is not None
+        self._mission_suspended, self._fresh_since = False, None
+        state = self.mission.core.state.value
+        return self._set(ControlMode.ACTIVE, f"odometry back for {back_s:.1f} s: mission resumes ({state})")
+
     def _autopilot_landing(self, vehicle: VehicleStatus | None) -> bool:
         """DONE by a land that the autopilot has taken (it left offboard), or that is over (on the
         ground, or disarmed): nothing to steer. A hold towards the last hover point would only pull
@@ -714,6 +753,8 @@ def _is_offboard_mode(v: VehicleStatus) -> bool:
     return v.mode in ("OFFBOARD", "GUIDED")
 
 
+ODOMETRY_STALE_REASON = "odometry stale"
+RESUMABLE_MISSION_STATES = RETRY_STATES | {MissionState.RECOVER}
 LANDED_STATE_IN_AIR = 2  # VehicleStatus.landed_state (MAV_LANDED_STATE_IN_AIR)
 TAKEOFF_LEFT_GROUND_M = 0.1  # risen this far: the autopilot's takeoff is under way, stop asking
 MAV_LANDED_STATE_ON_GROUND = 1

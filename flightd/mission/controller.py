@@ -230,6 +230,13 @@ class MissionController:
             )
         return self._rig_cache[1]
 
+    def suspend(self, t_s: float, reason: str) -> None:
+        """The control core holds on stale odometry and will resume: an attempt backs off into
+        RECOVER (a retry, if one is left), a recovery goes on waiting it out."""
+        self.core.interrupt(t_s, reason)
+        self.q_cmd = None  # re-anchored on the attitude odometry gives when it is back
+        self._last_t = None
+
     def abort(self, t_s: float, reason: str, link_ok: bool, odometry_fresh: bool) -> None:
         """The control core left the mission (hold): abort it, so a resume starts from ACQUIRE."""
         self.core.step(

@@ -493,6 +493,16 @@ class MissionCore:
         else:
             self._abort(t_s, why, detail)
 
+    def interrupt(self, t_s: float, detail: str) -> None:
+        """Odometry went stale under the control loop: an attempt backs off (RECOVER), a
+        recovery keeps waiting; any other state aborts."""
+        if self.state is S.RECOVER:
+            return
+        if self.state in RETRY_STATES:
+            self._fail(t_s, AbortReason.ODOMETRY_STALE, detail)
+        else:
+            self._abort(t_s, AbortReason.ODOMETRY_STALE, detail)
+
     def _start_run(self, t_s: float, reason: str) -> None:
         self.attempt, self.retries, self.gave_up, self._fault = 1, 0, False, None
         self._go(t_s, S.ACQUIRE, reason)

@@ -3,7 +3,12 @@ plan, operator commands reaching the mission, and the mission aborted when the c
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
+
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from flightd.control.core import ControlCore, Request
 from flightd.control.plan import PlanStep
@@ -13,7 +18,7 @@ from flightd.mission.core import MissionConfig, MissionState
 from flightd.msgs import ControlMode, OperatorCommand, OperatorCommandKind
 from flightd.perception.extrinsics import RigExtrinsics
 
-from .test_core import LIMITS, FakeAutopilot, cfg, drive
+from .test_core import LIMITS, FakeAutopilot, cfg, drive, odom
 
 K = OperatorCommandKind
 
@@ -101,3 +106,101 @@ def test_a_mission_that_gives_up_after_its_retries_lands_or_holds_per_profile():
             # the mission hovers backed off, flown by the core, until an operator engages
             assert not lands and core.mode is ControlMode.ACTIVE
             assert core.mission is not None and core.mission.core.state is MissionState.ABORT
+
+
+def no_odometry(t):
+    return None
+
+
+def test_stale_odometry_mid_mission_backs_off_and_resumes_once_odometry_is_back():
+    # Given a mission flying its attempt
+    core = core_with_mission()
+    ap = FakeAutopilot()
+    drive(core, ap, 0.0, 1.0)
+    assert core.mission is not None and core.mission.core.state is MissionState.ACQUIRE
+    # When odometry stops for 0.5 s (a starved machine), the core holds and the mission backs off
+    drive(core, ap, 1.0, 1.5, odom_fn=no_odometry)
+    assert core.mode is ControlMode.HOLD and core.reason == "odometry stale"
+    assert core.mission.core.state is MissionState.RECOVER
+    # Then with odometry back for resume_after_loss_s, the core flies the mission's recovery itself
+    res = drive(core, ap, 1.5, 3.5)
+    resumed = next(r for r in res if r.state.mode is ControlMode.ACTIVE)
+    assert resumed.state.t_s >= 1.5 + core.cfg.resume_after_loss_s - 1e-9
+    assert "mission resumes" in resumed.state.reason
+    outs = [r.mission.mission for r in res if r.mission is not None]
+    assert outs and outs[0].state is MissionState.RECOVER and outs[0].attempt == 1
+    assert all(r.setpoint is not None for r in res)
+
+
+def test_an_operator_hold_during_an_odometry_loss_makes_the_hold_final():
+    core = core_with_mission()
+    ap = FakeAutopilot()
+    drive(core, ap, 0.0, 1.0)
+    drive(core, ap, 1.0, 1.5, odom_fn=no_odometry)
+    res = drive(core, ap, 1.5, 4.0, commands={1.6: OperatorCommand(1.6, K.HOLD, source="console")})
+    assert all(r.state.mode is ControlMode.HOLD for r in res)
+    assert core.mission is not None and core.mission.core.state is MissionState.ABORT
+
+
+def test_without_auto_resume_an_odometry_loss_hold_stays_final():
+    mission = MissionController(MissionConfig(), PoliciesConfig(), RigExtrinsics(), LIMITS)
+    core = ControlCore(
+        replace(cfg(), resume_after_loss_s=0.0), [PlanStep("mission"), PlanStep("land")], mission
+    )
+    ap = FakeAutopilot()
+    drive(core, ap, 0.0, 1.0)
+    drive(core, ap, 1.0, 1.5, odom_fn=no_odometry)
+    res = drive(core, ap, 1.5, 4.0)
+    assert all(r.state.mode is ControlMode.HOLD for r in res)
+    assert mission.core.state is MissionState.ABORT
+
+
+def test_a_resume_needs_the_vehicle_still_offboard_and_armed():
+    core = core_with_mission()
+    ap = FakeAutopilot()
+    drive(core, ap, 0.0, 1.0)
+    drive(core, ap, 1.0, 1.5, odom_fn=no_odometry)
+    ap.mode = "POSCTL"  # the pilot took over during the loss
+    res = drive(core, ap, 1.5, 4.0)
+    assert all(r.state.mode is ControlMode.HOLD for r in res)
+
+
+SEGMENTS = st.lists(
+    st.tuples(st.sampled_from(["fly", "stale", "link_loss", "operator_hold"]), st.floats(0.05, 1.5)),
+    min_size=1,
+    max_size=8,
+)
+
+
+@settings(max_examples=40, deadline=None)
+@given(segments=SEGMENTS, retries=st.integers(0, 2))
+def test_only_stale_odometry_resumes_by_itself_and_retries_stay_bounded(segments, retries):
+    # Given a mission flying its first attempt
+    core = core_with_mission(max_retries=retries)
+    ap = FakeAutopilot()
+    drive(core, ap, 0.0, 1.0)
+    t, final = 1.0, False
+    for kind, dur in segments:
+        cmds = {t: OperatorCommand(t, K.HOLD, source="console")} if kind == "operator_hold" else None
+        res = drive(
+            core,
+            ap,
+            t,
+            t + dur,
+            link_ok=kind != "link_loss",
+            odom_fn=no_odometry if kind == "stale" else odom,
+            commands=cmds,
+        )
+        t += dur
+        if kind in ("link_loss", "operator_hold") and any(r.state.mode is ControlMode.HOLD for r in res):
+            final = True
+        # Then a hold for the operator or the link is final: nothing resumes the mission but an engage
+        if final:
+            assert all(r.state.mode is not ControlMode.ACTIVE for r in res[-1:])
+            assert core.mission is not None and core.mission.core.state is MissionState.ABORT
+        # every setpoint sent is finite, and the retries never pass the profile's limit
+        for r in res:
+            if r.setpoint is not None:
+                assert all(math.isfinite(v) for v in (*r.setpoint.p_ned_m, *r.setpoint.v_ned_mps))
+            if r.mission is not None:
+                assert r.mission.mission.retries <= retries
