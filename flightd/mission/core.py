@@ -450,6 +450,7 @@ class MissionCore:
         self._contact_since: float | None = None
         self._no_contact_since: float | None = None
         self._events: list[MissionEvent] = []
+        self._carried: list[MissionEvent] = []  # transitions made between steps (interrupt)
         self._notes: list[str] = []
         self.attempt = 0  # of the current run (set to 1 by an engage)
         self.retries = 0
@@ -498,10 +499,12 @@ class MissionCore:
         recovery keeps waiting; any other state aborts."""
         if self.state is S.RECOVER:
             return
+        self._events = []
         if self.state in RETRY_STATES:
             self._fail(t_s, AbortReason.ODOMETRY_STALE, detail)
         else:
             self._abort(t_s, AbortReason.ODOMETRY_STALE, detail)
+        self._carried.extend(self._events)  # reported with the next step's output
 
     def _start_run(self, t_s: float, reason: str) -> None:
         self.attempt, self.retries, self.gave_up, self._fault = 1, 0, False, None
@@ -556,7 +559,7 @@ class MissionCore:
         # The reference integrates a clamped dt: a stalled loop or a clock step must not jump it.
         dt = 0.0 if self._last_t is None else max(0.0, min(self.cfg.max_step_s, t - self._last_t))
         self._last_t = t
-        self._events = []
+        self._events, self._carried = self._carried, []
         self._notes = []
         select: int | None = None
 

@@ -211,3 +211,18 @@ def test_recover_has_a_wall_distance_bound_to_give_up_on() -> None:
     assert out.abort_reason is AbortReason.RETRIES_EXHAUSTED
     assert out.t_s - t0 >= cfg.recover_timeout_s - DT_S
     assert out.land  # default after_retries: land
+
+
+def test_an_interrupt_by_the_control_loop_is_reported_with_the_next_step() -> None:
+    # Given a run in APPROACH, interrupted between two steps (the control loop held on stale odometry)
+    sim = sim_near_the_wall(MissionConfig())
+    sim.core.interrupt(sim.t_s, "odometry stale")
+    assert sim.core.state is S.RECOVER
+    # Then the next step's output carries the transition, once, with its attempt
+    first, second = sim.tick(), sim.tick()
+    assert [(e.from_state, e.to_state, e.attempt) for e in first.events] == [(S.APPROACH, S.RECOVER, 1)]
+    assert first.events[0].reason.startswith("odometry_stale: odometry stale; backing off")
+    assert not second.events
+    # and an interrupt while recovering changes nothing
+    sim.core.interrupt(sim.t_s, "odometry stale")
+    assert sim.core.state is S.RECOVER and not sim.tick().events
