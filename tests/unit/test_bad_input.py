@@ -10,6 +10,10 @@ bombs, ports in use) run in child processes: tests/integration/test_bad_input.py
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import sys
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -451,10 +455,36 @@ def test_bad_input_gets_one_clear_line_and_exit_2(case: Case, tmp_path: Path, ca
     assert_one_clear_line(rc, err, names)
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root reads a mode-000 file: permission cannot be denied")
+NOBODY_UID = 65534  # root reads a mode-000 file: the daemon then runs as `nobody`, as a service would
+
+
 def test_an_unreadable_signing_key_gets_one_line(tmp_path: Path, capsys) -> None:
-    args, names = _key_unreadable(tmp_path)
-    rc, err = run_entry(cli.main, args, capsys)
+    if os.geteuid() != 0:
+        args, names = _key_unreadable(tmp_path)
+        rc, err = run_entry(cli.main, args, capsys)
+    else:
+        shared = Path(tempfile.mkdtemp(prefix="flightd-key-"))  # pytest's tmp_path is root-only
+        try:
+            shared.chmod(0o755)
+            args, names = _key_unreadable(shared)
+            home = shared / "home"  # writable, or onnxruntime warns that it cannot keep its state
+            home.mkdir(mode=0o777)
+            home.chmod(0o777)
+            done = subprocess.run(
+                [
+                    *("setpriv", f"--reuid={NOBODY_UID}", f"--regid={NOBODY_UID}", "--clear-groups"),
+                    *(sys.executable, "-m", "flightd", *args),
+                ],
+                cwd=ROOT,
+                env={**os.environ, "PYTHONPATH": str(ROOT), "HOME": str(home)},
+                capture_output=True,
+                text=True,
+                timeout=120,
+                check=False,
+            )
+            rc, err = done.returncode, done.stderr
+        finally:
+            shutil.rmtree(shared, ignore_errors=True)
     assert_one_clear_line(rc, err, names)
 
 
