@@ -4,6 +4,8 @@ A transport moves bytes only; framing is the codec's job. `on_bytes(data, peer)`
 every datagram / stream chunk. `send(data)` never blocks: a datagram link with no peer yet, or a
 stream link that is down, drops the bytes and counts them. Stream transports (tcp, serial)
 reconnect on their own with a capped back-off; `tcpin` serves any number of clients.
+`send_to(data, peer)` sends to one peer of a listening transport (udpin: an address, tcpin: a
+client connection), the key its bytes arrived with: a server answering several stations.
 
 A listening transport (udpin, tcpin) can be locked to one peer (`lock_peer`): from then on it
 hears and answers only that peer (udpin: its address and port; tcpin: that one client
@@ -78,6 +80,11 @@ class Transport:
 
     def send(self, data: bytes) -> None:
         raise NotImplementedError
+
+    def send_to(self, data: bytes, peer: Any) -> None:
+        """Send to one peer of a listening transport (the key its bytes arrived with); a link with
+        one peer sends to that one."""
+        self.send(data)
 
     async def close(self) -> None:
         raise NotImplementedError
@@ -174,7 +181,8 @@ class UdpTransport(Transport):
             return
         self._tr.sendto(data, self.peer)
 
-    def send_to(self, data: bytes, addr: tuple[str, int]) -> None:
+    def send_to(self, data: bytes, peer: Any) -> None:
+        addr = (peer[0], peer[1])
         if self._tr is None or self._tr.is_closing():
             self.tx_dropped += 1
             return
@@ -353,6 +361,13 @@ class TcpServerTransport(Transport):
     def local_address(self) -> tuple[str, int]:
         assert self._server is not None
         return self._server.sockets[0].getsockname()[:2]  # type: ignore[no-any-return]
+
+    def send_to(self, data: bytes, peer: Any) -> None:
+        """Write to one client connection (as delivered to on_bytes), if it is still open."""
+        if peer not in self._clients or peer.is_closing():
+            self.tx_dropped += 1
+            return
+        peer.write(data)
 
     def send(self, data: bytes) -> None:
         if self._locked is not None or not self.learn_peer:

@@ -19,8 +19,12 @@ On the wire:
   on this link flightd is the only component. `autopilot_type=MAV_AUTOPILOT_INVALID` where the
   operator link is routed together with the autopilot's, so a GCS does not pick flightd.
 - STATUSTEXTs longer than 50 characters go out in MAVLink 2 chunks (flightd.operator.statustext).
-- udpin: frames go to every station heard from recently (at most MAX_UDP_PEERS), not to whoever
-  sent the last datagram: a frame that fails its checks does not redirect the link.
+- Several ground stations at once, as a MAVLink router serves them (udpin and tcpin): every
+  station heard within CLIENT_TIMEOUT_S (at most MAX_CLIENTS; udpin: by address and port, tcpin:
+  by connection) gets the heartbeat, the telemetry, mode-change STATUSTEXTs and the PARAM_VALUE of
+  an accepted change; a reply goes to the station that asked only (PARAM_VALUEs for its request,
+  COMMAND_ACK, refusal STATUSTEXTs, TUNNEL and MAVFTP replies). A station is served only once a
+  frame of it passed the codec's checks, so a frame that fails them does not add or redirect one.
 - NAMED_VALUE_FLOAT telemetry at `telemetry_rate_hz`: see TELEMETRY_NAMES.
 - TUNNEL introspection (flightd.operator.tunnel): a request names a provider, the reply is that
   provider's JSON dict in chunks; an unknown provider or one that raises gets an error reply. The
@@ -38,7 +42,10 @@ REJECT drops them all (counted, `["link"]["rx_unsigned_rejected"]`, nothing answ
 answers unsigned reads (heartbeats, parameter reads, introspection) so a parameter screen can show
 values. Either way PARAM_SET and COMMAND_LONG must be signed and come from a system id in
 `allowed_system_ids`; anything else is refused and counted (`status()["refused_unsigned"]`,
-`["refused_sysid"]`).
+`["refused_sysid"]`). Each station's signing is its own (`status()["clients"]`): under REJECT a
+station that sends nothing signed (an unsigned RADIO_STATUS passes the codec) is never served,
+nothing at all reaches it; under ACCEPT an unsigned station gets what every station gets and the
+answers to its own reads, never the acks and refusals of a signed station's writes.
 
 Flight lock: while the vehicle is armed (vehicle_status) or flightd is flying (control_state
 ENTERING / ACTIVE / HOLD) only parameters matching `params_in_flight` (shell globs) may be set;
@@ -54,6 +61,7 @@ import collections
 import contextlib
 import dataclasses
 import fnmatch
+import functools
 import inspect
 import math
 import struct
@@ -73,7 +81,7 @@ from flightd.link.signing import (
     load_state,
     save_state,
 )
-from flightd.link.transport import Transport, UdpTransport, make_transport
+from flightd.link.transport import Transport, make_transport
 from flightd.link.url import Scheme, parse_url
 from flightd.log import get_logger
 from flightd.mission.core import MissionState
@@ -122,8 +130,8 @@ MAV_SEVERITY_ERROR = 3
 MAV_SEVERITY_WARNING = 4
 MAV_SEVERITY_NOTICE = 5
 MAV_SEVERITY_INFO = 6
-MAX_UDP_PEERS = 4  # udpin: stations served at once (console, GCS, ...)
-UDP_PEER_TIMEOUT_S = 10.0  # ... each until this long silent (stations send 1 Hz heartbeats)
+MAX_CLIENTS = 8  # udpin / tcpin: stations served at once (flightctl, MAVProxy, QGC, scripts ...)
+CLIENT_TIMEOUT_S = 10.0  # ... each until this long silent (stations send 1 Hz heartbeats)
 
 # Parameters that may be set in flight by default: detector and depth-fusion tuning and the plan's
 # reference acceleration (bounded by LIM_MAX_ACC). Not the gains, limits, policy weights or the
@@ -185,6 +193,26 @@ def mode_index(mode: ControlMode) -> int:
     return CONTROL_MODES.index(mode)
 
 
+class _Everyone:
+    """`to=EVERY_CLIENT`: a frame for every station served, not a reply to one."""
+
+    def __repr__(self) -> str:
+        return "EVERY_CLIENT"
+
+
+EVERY_CLIENT: Any = _Everyone()
+
+
+@dataclass(slots=True)
+class _Client:
+    """A ground station on a udpin / tcpin link, by the peer key its bytes arrive with."""
+
+    name: str  # host:port, for status and logs
+    heard_s: float  # monotonic time of its last good frame
+    signed: bool  # its last good frame carried a valid signature
+    rx: int = 0  # good frames from it
+
+
 class OperatorServer:
     """The async shell around ParamTable and commands.interpret on one MAVLink link."""
 
@@ -227,10 +255,10 @@ class OperatorServer:
         self.transport: Transport = make_transport(self.url, self._on_bytes)
         self._t0_s = time.monotonic()
         self._mode: ControlMode | None = None
-        self._sources: set[tuple[int, int]] = set()  # (system, component) heard on this link
-        self._peers: collections.OrderedDict[Any, float] = (
-            collections.OrderedDict()
-        )  # udpin: addr -> last heard
+        # udpin / tcpin serve every station heard recently; other schemes have one peer.
+        self._routed = self.url.scheme in (Scheme.UDPIN, Scheme.TCPIN)
+        self._clients: collections.OrderedDict[Any, _Client] = collections.OrderedDict()
+        self._sources: set[tuple[int, int]] = set()  # single-peer links: (system, component) heard
         self._statustext_id = 0
         self._state_path = (
             Path(config.signing_state_file) if config.signing and config.signing_state_file else None
@@ -253,6 +281,7 @@ class OperatorServer:
             "introspect_requests": 0,
             "introspect_errors": 0,
             "introspect_bad": 0,
+            "clients_dropped": 0,
         }
 
     # --- life cycle -----------------------------------------------------------------------------
@@ -334,23 +363,54 @@ class OperatorServer:
 
     # --- outgoing -------------------------------------------------------------------------------
 
-    def _send(self, msg: MAVLinkMessage) -> None:
+    def _send(self, msg: MAVLinkMessage, *, to: Any = EVERY_CLIENT) -> None:
+        """Encode `msg` and send it to every station served, or (`to`: a peer key) to that one only."""
         data = self.codec.encode(msg)
-        if self.url.scheme is not Scheme.UDPIN:
+        if not self._routed:
             self.transport.send(data)
             return
-        assert isinstance(self.transport, UdpTransport)
+        if to is not EVERY_CLIENT:
+            if to in self._clients:
+                self.transport.send_to(data, to)
+            return
+        self._expire_clients()
+        for key in self._clients:
+            self.transport.send_to(data, key)
+
+    def _expire_clients(self) -> None:
         now = time.monotonic()
-        for addr, heard in list(self._peers.items()):
-            if now - heard > UDP_PEER_TIMEOUT_S:
-                del self._peers[addr]
-            else:
-                self.transport.send_to(data, addr)
+        for key, client in list(self._clients.items()):
+            closed = getattr(key, "is_closing", None)  # tcpin: the client's connection
+            if now - client.heard_s > CLIENT_TIMEOUT_S or (closed is not None and closed()):
+                del self._clients[key]
+                if closed is not None:
+                    self.codec.forget_stream(key)
+                log.info("ground station gone", station=client.name, signed=client.signed)
+
+    def _admit(self, key: Any, peer: Any, signed: bool) -> bool:
+        """Note a good frame from `key`; True when that station is new (it gets a heartbeat now)."""
+        client = self._clients.get(key)
+        now = time.monotonic()
+        if client is not None:
+            client.heard_s, client.signed = now, signed
+            client.rx += 1
+            self._clients.move_to_end(key)
+            return False
+        self._clients[key] = _Client(_peer_name(peer), now, signed, 1)
+        while len(self._clients) > MAX_CLIENTS:
+            # Make room: the longest-silent unsigned station first, so unsigned input under ACCEPT
+            # cannot push a signed station out.
+            victim = next((k for k, c in self._clients.items() if not c.signed), next(iter(self._clients)))
+            gone = self._clients.pop(victim)
+            self.counts["clients_dropped"] += 1
+            log.warning("ground station dropped: too many", station=gone.name, max_clients=MAX_CLIENTS)
+        log.info("ground station heard", station=_peer_name(peer), signed=signed)
+        return key in self._clients
 
     def _time_boot_ms(self) -> int:
         return int((time.monotonic() - self._t0_s) * 1000) & 0xFFFFFFFF
 
-    def send_heartbeat(self) -> None:
+    def send_heartbeat(self, *, to: Any = EVERY_CLIENT) -> None:
         st = self.t_state.latest()
         mode = st.mode if st is not None else ControlMode.IDLE
         active = mode in (ControlMode.ENTERING, ControlMode.ACTIVE, ControlMode.HOLD)
@@ -361,15 +421,17 @@ class OperatorServer:
                 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                 mode_index(mode),
                 MAV_STATE_ACTIVE if active else MAV_STATE_STANDBY,
-            )
+            ),
+            to=to,
         )
 
-    def statustext(self, severity: int, text: str) -> None:
-        """One STATUSTEXT, or MAVLink 2 chunks sharing an id when the text is longer than 50."""
+    def statustext(self, severity: int, text: str, *, to: Any = EVERY_CLIENT) -> None:
+        """One STATUSTEXT, or MAVLink 2 chunks sharing an id when the text is longer than 50;
+        to every station, or (`to`) to the one whose request it answers."""
         log.info("operator statustext", text=text)
         self._statustext_id = self._statustext_id % 0xFFFF + 1
         for text_id, seq, piece in chunk(text, self._statustext_id):
-            self._send(self.codec.mav.statustext_encode(severity, piece, text_id, seq))
+            self._send(self.codec.mav.statustext_encode(severity, piece, text_id, seq), to=to)
 
     def telemetry(self) -> dict[str, float]:
         """The values send_telemetry() puts on the wire, from the latest bus messages."""
@@ -407,14 +469,15 @@ class OperatorServer:
         for name, value in self.telemetry().items():
             self._send(self.codec.mav.named_value_float_encode(t_ms, name.encode(), float(value)))
 
-    def _send_param(self, info: ParamInfo) -> None:
+    def _send_param(self, info: ParamInfo, *, to: Any = EVERY_CLIENT) -> None:
         index = self.params.index(info.name)
         assert index is not None
         value = wire_value(info, self.params.get(info.name))
         self._send(
             self.codec.mav.param_value_encode(
                 info.name.encode(), value, info.mav_type, len(self.params), index
-            )
+            ),
+            to=to,
         )
 
     # --- incoming -------------------------------------------------------------------------------
@@ -422,15 +485,27 @@ class OperatorServer:
     def _on_bytes(self, data: bytes, peer: Any) -> None:
         stream = None if self.transport.datagram else peer
         msgs = self.codec.decode(data, datagram=self.transport.datagram, stream=stream)
-        if msgs and self.url.scheme is Scheme.UDPIN:
-            # Only a datagram that passed the codec's checks makes its sender a station we serve.
-            addr = (peer[0], peer[1])
-            self._peers[addr] = time.monotonic()
-            self._peers.move_to_end(addr)
-            while len(self._peers) > MAX_UDP_PEERS:
-                self._peers.popitem(last=False)
+        if not self._routed:
+            for m in msgs:
+                source = (m.get_srcSystem(), m.get_srcComponent())
+                if source not in self._sources:
+                    self._sources.add(source)  # a station just heard learns who we are now
+                    self.send_heartbeat()
+                self.handle(m)
+            return
+        # udpin: the sender's address and port; tcpin: its connection.
+        key = (peer[0], peer[1]) if self.transport.datagram else peer
         for m in msgs:
-            self.handle(m)
+            signed = bool(m.get_signed())
+            if (
+                self.config.signing is not None
+                and not signed
+                and self.config.unsigned is UnsignedPolicy.REJECT
+            ):
+                continue  # only RADIO_STATUS gets here unsigned: it serves no station
+            if self._admit(key, peer, signed):
+                self.send_heartbeat(to=key)  # a station just heard learns who we are now
+            self.handle(m, reply_to=key)
 
     def _for_us(self, m: MAVLinkMessage) -> bool:
         return int(m.target_system) in (0, self.config.system_id) and int(m.target_component) in (
@@ -438,35 +513,32 @@ class OperatorServer:
             self.config.component_id,
         )
 
-    def handle(self, m: MAVLinkMessage) -> None:
-        """Answer one decoded message (all replies are sent before this returns)."""
+    def handle(self, m: MAVLinkMessage, *, reply_to: Any = EVERY_CLIENT) -> None:
+        """Answer one decoded message (all replies are sent before this returns), to the station
+        `reply_to` (a peer key; single-peer links have just the one)."""
         t = m.get_type()
-        source = (m.get_srcSystem(), m.get_srcComponent())
-        if source not in self._sources:
-            # A ground station just heard from learns who we are now, not up to a second later.
-            self._sources.add(source)
-            self.send_heartbeat()
+        to = reply_to
         if t == "PARAM_REQUEST_LIST" and self._for_us(m):
             self.counts["param_requests"] += 1
             for each in self.params:
-                self._send_param(each)
+                self._send_param(each, to=to)
         elif t == "PARAM_REQUEST_READ" and self._for_us(m):
             self.counts["param_requests"] += 1
             index = int(m.param_index)
             found = self.params.at(index) if index >= 0 else self.params.info(_param_id(m.param_id))
             if found is not None:
-                self._send_param(found)
+                self._send_param(found, to=to)
             # An unknown name or index gets no answer: the protocol's clients time out and report it.
         elif t == "PARAM_SET" and self._for_us(m):
-            self._param_set(m)
+            self._param_set(m, to)
         elif t == "COMMAND_LONG" and self._for_us(m):
-            self._command_long(m)
+            self._command_long(m, to)
         elif t == "FILE_TRANSFER_PROTOCOL" and self._for_us(m):
-            self._ftp_nak(m)
+            self._ftp_nak(m, to)
         elif t == "TUNNEL" and int(m.payload_type) == PAYLOAD_REQUEST and self._for_us(m):
-            self._introspect(m)
+            self._introspect(m, to)
 
-    def _introspect(self, m: MAVLinkMessage) -> None:
+    def _introspect(self, m: MAVLinkMessage, to: Any = EVERY_CLIENT) -> None:
         """Answer one TUNNEL request: the provider's reply in chunks, or the chunks asked for again."""
         payload = bytes(m.payload[: min(int(m.payload_length), TUNNEL_PAYLOAD_BYTES)])
         try:
@@ -495,7 +567,8 @@ class OperatorServer:
             self._send(
                 self.codec.mav.tunnel_encode(
                     m.get_srcSystem(), m.get_srcComponent(), PAYLOAD_REPLY, len(c), padded
-                )
+                ),
+                to=to,
             )
 
     def _reply_body(self, name: str) -> bytes:
@@ -512,7 +585,7 @@ class OperatorServer:
             log.warning("introspection provider failed", provider=name, error=str(e))
             return encode_body({"ok": False, "error": f"{name} failed: {type(e).__name__}: {e}"[:2000]})
 
-    def _ftp_nak(self, m: MAVLinkMessage) -> None:
+    def _ftp_nak(self, m: MAVLinkMessage, to: Any = EVERY_CLIENT) -> None:
         """Refuse every MAVFTP request at once. MAVProxy fetches parameters by FTP first and falls
         back to PARAM_REQUEST_LIST only after a timeout, unless the open is refused."""
         header = bytes(m.payload[:FTP_HEADER_LEN])
@@ -523,7 +596,8 @@ class OperatorServer:
         reply = struct.pack("<HBBBBBBIB", (seq + 1) & 0xFFFF, session, FTP_OP_NAK, 1, opcode, 0, 0, 0, error)
         payload = list(reply) + [0] * (FTP_PAYLOAD_LEN - len(reply))
         self._send(
-            self.codec.mav.file_transfer_protocol_encode(0, m.get_srcSystem(), m.get_srcComponent(), payload)
+            self.codec.mav.file_transfer_protocol_encode(0, m.get_srcSystem(), m.get_srcComponent(), payload),
+            to=to,
         )
 
     def _write_allowed(self, m: MAVLinkMessage) -> str:
@@ -551,13 +625,13 @@ class OperatorServer:
     def settable_in_flight(self, name: str) -> bool:
         return any(fnmatch.fnmatchcase(name, pat.upper()) for pat in self.config.params_in_flight)
 
-    def _param_set(self, m: MAVLinkMessage) -> None:
+    def _param_set(self, m: MAVLinkMessage, to: Any = EVERY_CLIENT) -> None:
         self.counts["param_sets"] += 1
         name = _param_id(m.param_id)
         info = self.params.info(name)
         if info is None:
             self.counts["param_refused"] += 1
-            self.statustext(MAV_SEVERITY_WARNING, f"no param {name}")
+            self.statustext(MAV_SEVERITY_WARNING, f"no param {name}", to=to)
             return  # nothing to echo: the client's wait for this name's PARAM_VALUE fails
         denied = self._write_allowed(m)
         if not denied and self.config.signing is not None:
@@ -573,13 +647,14 @@ class OperatorServer:
             ok, reason = self.params.set(name, float(m.param_value))
         if ok:
             log.info("parameter set", name=name, key=info.key, value=self.params.get(name))
+            self._send_param(info)  # every station's parameter screen shows the new value
         else:
             self.counts["param_refused"] += 1
             log.warning("parameter refused", name=name, reason=reason)
-            self.statustext(MAV_SEVERITY_WARNING, reason)
-        self._send_param(info)
+            self.statustext(MAV_SEVERITY_WARNING, reason, to=to)
+            self._send_param(info, to=to)
 
-    def _command_long(self, m: MAVLinkMessage) -> None:
+    def _command_long(self, m: MAVLinkMessage, to: Any = EVERY_CLIENT) -> None:
         self.counts["commands"] += 1
         cmd_id = int(m.command)
         denied = self._write_allowed(m)
@@ -596,7 +671,7 @@ class OperatorServer:
             )
             result, text = decision.result, decision.text
             if decision.accepted and decision.command is None:
-                result, text = self._run_handler(decision.name, decision.extra)
+                result, text = self._run_handler(decision.name, decision.extra, to)
         if decision is not None and result == MAV_RESULT_ACCEPTED:
             if decision.command is not None:
                 self.commands.put(decision.command)
@@ -608,12 +683,13 @@ class OperatorServer:
                 log.debug("operator command unsupported", command=cmd_id)
             else:
                 log.warning("operator command refused", command=cmd_id, result=RESULT_NAMES.get(result))
-                self.statustext(MAV_SEVERITY_WARNING, text)
+                self.statustext(MAV_SEVERITY_WARNING, text, to=to)
         self._send(
-            self.codec.mav.command_ack_encode(cmd_id, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+            self.codec.mav.command_ack_encode(cmd_id, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()),
+            to=to,
         )
 
-    def _run_handler(self, name: str, extra: dict[str, Any]) -> tuple[int, str]:
+    def _run_handler(self, name: str, extra: dict[str, Any], to: Any = EVERY_CLIENT) -> tuple[int, str]:
         try:
             out = self.handlers[name](extra)
         except Exception as e:  # the operator hears why; the link keeps serving
@@ -621,21 +697,36 @@ class OperatorServer:
         if inspect.isawaitable(out):
             task = asyncio.ensure_future(out)
             self._handler_tasks.add(task)
-            task.add_done_callback(self._handler_done)
+            task.add_done_callback(functools.partial(self._handler_done, to))
         return MAV_RESULT_ACCEPTED, ""
 
-    def _handler_done(self, task: asyncio.Future[Any]) -> None:
+    def _handler_done(self, to: Any, task: asyncio.Future[Any]) -> None:
         self._handler_tasks.discard(task)  # type: ignore[arg-type]
         if not task.cancelled() and task.exception() is not None:
-            self.statustext(MAV_SEVERITY_ERROR, f"command failed: {task.exception()}")
+            self.statustext(MAV_SEVERITY_ERROR, f"command failed: {task.exception()}", to=to)
 
     def status(self) -> dict[str, Any]:
+        now = time.monotonic()
+        if self._routed:
+            self._expire_clients()
         return {
             "url": str(self.url),
             "params": len(self.params),
             **self.counts,
+            "clients": [
+                {"station": c.name, "signed": c.signed, "rx": c.rx, "age_s": round(now - c.heard_s, 1)}
+                for c in self._clients.values()
+            ],
             "link": self.codec.stats.as_dict(),
         }
+
+
+def _peer_name(peer: Any) -> str:
+    """host:port of a udpin address or a tcpin connection."""
+    if isinstance(peer, tuple):
+        return f"{peer[0]}:{peer[1]}"
+    name = peer.get_extra_info("peername") if hasattr(peer, "get_extra_info") else None
+    return f"{name[0]}:{name[1]}" if name else "?"
 
 
 def _param_id(raw: Any) -> str:

@@ -72,7 +72,7 @@ async def test_lost_chunks_are_asked_for_again(free_udp_port: Callable[[], int])
         dropped: list[int] = []
         real_send = server._send
 
-        def lossy(msg: Any) -> None:
+        def lossy(msg: Any, **kw: Any) -> None:
             if msg.get_type() == "TUNNEL" and msg.payload_type == PAYLOAD_REPLY:
                 key = bytes(msg.payload[: msg.payload_length])
                 index = int.from_bytes(key[3:5], "little")
@@ -80,7 +80,7 @@ async def test_lost_chunks_are_asked_for_again(free_udp_port: Callable[[], int])
                     sent.add(key)
                     dropped.append(index)
                     return
-            real_send(msg)
+            real_send(msg, **kw)
 
         server._send = lossy  # type: ignore[method-assign]
         # When the console asks
@@ -97,10 +97,10 @@ async def test_a_lost_request_is_repeated(free_udp_port: Callable[[], int]) -> N
         real = server._introspect
         calls = []
 
-        def first_lost(m: Any) -> None:
+        def first_lost(m: Any, *to: Any) -> None:
             calls.append(m)
             if len(calls) > 1:
-                real(m)
+                real(m, *to)
 
         server._introspect = first_lost  # type: ignore[method-assign]
         data, err = await c.introspect("small", 3.0)
