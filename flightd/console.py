@@ -69,6 +69,7 @@ from flightd.operator.params import (
     shortest_float32_decimal,
     to_float32,
 )
+from flightd.operator.statustext import Reassembler as TextReassembler
 from flightd.operator.tunnel import (
     MAX_RESEND,
     PAYLOAD_REPLY,
@@ -122,6 +123,13 @@ def _decode_param_value(value: float, mav_type: int) -> float | int | bool:
     return int(value) if math.isfinite(value) and float(value).is_integer() else value
 
 
+def _raw_text(raw: Any) -> str:
+    """STATUSTEXT.text as sent (a chunk's spaces at its ends belong to the whole text)."""
+    if isinstance(raw, bytes | bytearray):
+        raw = bytes(raw).decode("ascii", "replace")
+    return str(raw).split("\x00", 1)[0]
+
+
 def _text(raw: Any) -> str:
     if isinstance(raw, bytes | bytearray):
         raw = bytes(raw).decode("ascii", "replace")
@@ -153,6 +161,7 @@ class OperatorClient:
         self._request_id = 0
         self._assembly: Reassembler | None = None  # the introspection reply being collected
         self._assembly_error = ""
+        self._texts = TextReassembler()
 
     # --- link -----------------------------------------------------------------------------------
 
@@ -220,7 +229,10 @@ class OperatorClient:
         elif t == "COMMAND_ACK":
             self.acks.append((self.rx, int(m.command), int(m.result)))
         elif t == "STATUSTEXT":
-            self.statustexts.append((self.rx, _text(m.text)))
+            # A text longer than 50 characters arrives in MAVLink 2 chunks: keep it once it is whole.
+            whole = self._texts.feed(m.get_srcSystem(), comp, int(m.id), int(m.chunk_seq), _raw_text(m.text))
+            if whole is not None:
+                self.statustexts.append((self.rx, whole.strip()))
         elif t == "NAMED_VALUE_FLOAT":
             self.telemetry[_text(m.name)] = float(m.value)
         elif t == "TUNNEL" and int(m.payload_type) == PAYLOAD_REPLY and self._assembly is not None:

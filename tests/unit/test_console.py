@@ -170,6 +170,19 @@ async def test_refused_param_set_exits_1_with_flightds_reason(
         assert table.get("LIM_MAX_ACC") == 3.0
 
 
+async def test_a_refusal_longer_than_one_statustext_is_shown_whole(
+    free_udp_port: Callable[[], int], capsys: pytest.CaptureFixture[str]
+) -> None:
+    port = free_udp_port()
+    async with daemon(port):
+        # Given a refusal whose reason is longer than STATUSTEXT's 50 characters (sent in chunks)
+        ok, reason = ParamTable(Profile()).set("DET_MIN_AREA", 600.0)
+        assert not ok and len(reason) > 50
+        # flightctl prints it whole
+        assert await flightctl(port, "param", "set", "DET_MIN_AREA", "600") == console.EXIT_FAILED
+        assert reason in capsys.readouterr().err
+
+
 async def test_unknown_parameter_and_bad_value_messages(
     free_udp_port: Callable[[], int], capsys: pytest.CaptureFixture[str]
 ) -> None:
