@@ -30,6 +30,7 @@ from flightd.link.codec import MavCodec, mavlink
 from flightd.link.modes import MAV_MODE_FLAG_SAFETY_ARMED, px4_mode_name
 from flightd.link.transport import UdpTransport
 from flightd.link.url import parse_url
+from flightd.operator.statustext import Reassembler
 
 LOOPBACK = "127.0.0.1"
 PROCESS_STOP_TIMEOUT_S = 10.0  # SIGTERM grace before SIGKILL
@@ -286,6 +287,7 @@ class GcsObserver:
         self.history: list[VehicleView] = []
         self.estimate: list[tuple[float, tuple[float, float, float]]] = []  # (sim t_s, reported p_ned_m)
         self.statustext: list[str] = []
+        self._texts = Reassembler()
         self.heartbeats = 0
         self.servo_pwm: dict[int, int] = {}
 
@@ -317,7 +319,9 @@ class GcsObserver:
                 self.estimate.append((m.time_boot_ms * 1e-3, self.p_ned_m))
             elif t == "STATUSTEXT":
                 txt = m.text.decode(errors="replace") if isinstance(m.text, bytes) else str(m.text)
-                self.statustext.append(txt)
+                whole = self._texts.feed(m.get_srcSystem(), m.get_srcComponent(), m.id, m.chunk_seq, txt)
+                if whole is not None:  # a long text arrives in MAVLink 2 chunks
+                    self.statustext.append(whole)
             elif t == "SERVO_OUTPUT_RAW":
                 self.servo_pwm = {
                     i: getattr(m, f"servo{i}_raw") for i in range(1, 17) if hasattr(m, f"servo{i}_raw")

@@ -51,6 +51,7 @@ from flightd.link.transport import Transport, _ReconnectingStream, make_transpor
 from flightd.link.url import LinkUrl, parse_url
 from flightd.log import get_logger
 from flightd.msgs import Autopilot, ContactSensor, LinkStatus, Odometry, ServoState, Setpoint, VehicleStatus
+from flightd.operator.statustext import Reassembler
 
 log = get_logger("flightd.link")
 
@@ -153,6 +154,7 @@ class MavlinkConnection:
         self.bus = bus
         self.clock = clock or LinkClock()
         self.codec = MavCodec(config.system_id, config.component_id, config.signing)
+        self._texts = Reassembler()  # chunked STATUSTEXTs from the autopilot
         self.transport: Transport = make_transport(self.url, self._on_bytes)
         self.flavour: Flavour = Px4Flavour(config.target_system or 1, 1)
         self.autopilot: Autopilot | None = None
@@ -293,7 +295,12 @@ class MavlinkConnection:
             return
         if kind == "STATUSTEXT":
             text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else str(msg.text)
-            log.info("autopilot says", text=text, severity=int(msg.severity))
+            # PX4 sends a text longer than 50 characters in MAVLink 2 chunks: log it once, whole.
+            whole = self._texts.feed(
+                msg.get_srcSystem(), msg.get_srcComponent(), int(msg.id), int(msg.chunk_seq), text
+            )
+            if whole is not None:
+                log.info("autopilot says", text=whole, severity=int(msg.severity))
             return
         if kind == "NAMED_VALUE_FLOAT":
             name = msg.name.decode(errors="replace") if isinstance(msg.name, bytes) else str(msg.name)

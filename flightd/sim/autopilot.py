@@ -117,7 +117,6 @@ RTL_CLIMB_DONE_M = 0.3  # AUTO.RTL starts returning this close to its return alt
 RTL_ARRIVE_M = 0.5  # AUTO.RTL starts descending this close (horizontally) to home
 MIN_TAKEOFF_ALT_M = 0.5  # a NAV_TAKEOFF altitude below home + this uses MIS_TAKEOFF_ALT instead
 R_EARTH_M = 6378137.0  # WGS84 equatorial radius, flat-earth projection around home
-STATUSTEXT_LEN = 50
 STATUSTEXT_HISTORY = 100  # recent STATUSTEXTs kept for tests and introspection
 
 PX4_FLIGHT_SW_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 0xFF  # reports v1.14.0, release
@@ -1226,9 +1225,10 @@ class Autopilot:
     # --- outgoing messages ------------------------------------------------------------------------
 
     def _text(self, severity: int, text: str) -> Out:
+        """A STATUSTEXT with the whole text: the server sends one longer than 50 characters in
+        MAVLink 2 chunks (id, chunk_seq), as PX4 does."""
         self.statustexts.append(text)
-        raw = text.encode("ascii", "replace")[:STATUSTEXT_LEN]
-        return Out(None, mavlink.MAVLink_statustext_message(severity, raw, 0, 0))
+        return Out(None, mavlink.MAVLink_statustext_message(severity, text.encode("ascii", "replace"), 0, 0))
 
     def _time_boot_ms(self) -> int:
         return (self.t_us // 1000) & 0xFFFFFFFF

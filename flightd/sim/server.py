@@ -18,7 +18,8 @@ unpaced, as fast as the CPU allows. Timestamps on the wire are sim time (see aut
 
 The truth log (JSON lines, TRUE state, see `Autopilot.truth_record`) is written at t = 0 and then
 every TRUTH_PERIOD_US of sim time, and flushed every TRUTH_FLUSH_EVERY lines and at the end.
-This module has no frames of its own: it moves bytes (frames are documented in autopilot.py).
+This module has no frames of its own: it moves bytes (frames are documented in autopilot.py), and
+sends a STATUSTEXT longer than 50 characters in MAVLink 2 chunks (flightd.operator.statustext).
 """
 
 from __future__ import annotations
@@ -36,8 +37,9 @@ from dataclasses import dataclass
 from typing import Any, TextIO
 
 from flightd import lockstep
-from flightd.link.codec import MavCodec, MAVLinkMessage
+from flightd.link.codec import MavCodec, MAVLinkMessage, mavlink
 from flightd.log import get_logger
+from flightd.operator.statustext import STATUSTEXT_CHARS, chunk
 from flightd.sim.autopilot import LINK_NAMES, Autopilot, Out
 from flightd.sim.sensors import SensorStreamer
 from flightd.sim.vo_camera import VoCameraStreamer
@@ -323,6 +325,7 @@ class SimServer:
         self.tx_filter = tx_filter  # False: the message is withheld (injected faults)
         self._truth_next_us = 0
         self._truth_lines = 0
+        self._statustext_id = 0  # the id of the last chunked STATUSTEXT
 
     async def start(self) -> None:
         if self.sensors is not None:
@@ -386,12 +389,25 @@ class SimServer:
             self._send(self.ap.handle(msg, link))
 
     def _send(self, outs: list[Out]) -> None:
-        for link, msg in outs:
-            if link is None:
-                for i in range(len(self.transports)):
-                    self._send_one(i, msg)
-            else:
-                self._send_one(link, msg)
+        for link, whole in outs:
+            for msg in self._chunked(whole):
+                if link is None:
+                    for i in range(len(self.transports)):
+                        self._send_one(i, msg)
+                else:
+                    self._send_one(link, msg)
+
+    def _chunked(self, msg: MAVLinkMessage) -> list[MAVLinkMessage]:
+        """A STATUSTEXT longer than its 50 characters as MAVLink 2 chunks sharing one id (as PX4
+        sends them); anything else as it is."""
+        if msg.get_type() != "STATUSTEXT" or len(msg.text) <= STATUSTEXT_CHARS:
+            return [msg]
+        text = msg.text.decode("ascii", "replace") if isinstance(msg.text, bytes) else str(msg.text)
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        return [
+            mavlink.MAVLink_statustext_message(msg.severity, piece, text_id, seq)
+            for text_id, seq, piece in chunk(text, self._statustext_id)
+        ]
 
     def _send_one(self, link: int, msg: MAVLinkMessage) -> None:
         if self.tx_filter is not None and not self.tx_filter(msg):

@@ -635,3 +635,23 @@ async def test_tcpin_answers_only_the_identified_client(free_tcp_port):
         await forger.close()
         await fake.close()
         await conn.close()
+
+
+async def test_a_chunked_autopilot_statustext_is_logged_whole_once(free_udp_port):
+    # Given a PX4 streaming
+    conn, _bus, fake = await streaming_px4(free_udp_port())
+    text = "Preflight Fail: Accel Sensor 0 missing, check the IMU wiring and reboot"
+    assert len(text) > 50
+    try:
+        with capture_logs() as logs:
+            # When it says something longer than one STATUSTEXT, in MAVLink 2 chunks (id 7)
+            fake.send(mavlink.MAVLink_statustext_message(2, text[:50].encode(), 7, 0))
+            fake.send(mavlink.MAVLink_statustext_message(2, text[50:].encode(), 7, 1))
+            await wait_for(lambda: any(e["event"] == "autopilot says" for e in logs), 5, "statustext")
+            await asyncio.sleep(0.2)
+        # Then the daemon logs the whole text, once
+        said = [e["text"] for e in logs if e["event"] == "autopilot says"]
+        assert said == [text]
+    finally:
+        await fake.close()
+        await conn.close()

@@ -252,3 +252,40 @@ def test_main_runs_the_ardupilot_flavour(tmp_path: Path) -> None:
     ]  # fmt: skip
     assert main(args) == 0
     assert json.loads(truth.read_text().splitlines()[-1])["mode"] == "STABILIZE"
+
+
+async def test_a_statustext_longer_than_50_characters_goes_out_in_mavlink2_chunks() -> None:
+    # Given a sim and a ground station on its offboard link
+    from flightd.operator.statustext import Reassembler
+
+    gcs = await open_peer()
+    ap = Autopilot(Scenario(), seed=1)
+    server = SimServer(
+        ap, [LinkSpec("offboard", "127.0.0.1", 0, gcs.port), LinkSpec("gcs", "127.0.0.1", 0, free_udp_port())]
+    )
+    await server.start()
+    stop = asyncio.Event()
+    task = asyncio.create_task(server.run(stop))
+    try:
+        # When it is sent a setpoint the sim refuses with a 53-character STATUSTEXT
+        sim_off = ("127.0.0.1", server.bound_ports()["offboard"])
+        mask = mavlink.POSITION_TARGET_TYPEMASK_FORCE_SET | 0b111111  # a force, position and velocity ignored
+        gcs.send(
+            mavlink.MAVLink_set_position_target_local_ned_message(
+                0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0, 0, 0, 0, 0.0, 0.0, 1.0, 0, 0
+            ),
+            sim_off,
+        )
+        # Then the text arrives whole, in chunks sharing one id, numbered from 0
+        asm, chunks, text = Reassembler(), [], None
+        async with asyncio.timeout(RECV_TIMEOUT_S):
+            while text is None:
+                m, _ = await gcs.wait_for("STATUSTEXT")
+                chunks.append((m.id, m.chunk_seq))
+                text = asm.feed(1, 1, m.id, m.chunk_seq, m.text)
+        assert text == "SET_POSITION_TARGET_LOCAL_NED: FORCE is not supported"
+        assert [seq for _, seq in chunks] == [0, 1] and chunks[0][0] == chunks[1][0] != 0
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, RECV_TIMEOUT_S)
+        await server.close()
