@@ -60,6 +60,38 @@ def test_no_listening_socket_sets_so_reuseaddr_on_udp(free_udp_port: Callable[[]
     asyncio.run(run())
 
 
+async def test_tcpin_keeps_so_reuseaddr_to_rebind_after_a_restart_and_still_owns_its_port(
+    free_tcp_port: Callable[[], int],
+) -> None:
+    # tcpin sets SO_REUSEADDR. On a TCP listener (Linux) that only lets a restarted daemon bind
+    # while connections it closed linger in TIME_WAIT; a second listener still fails (test above).
+    port = free_tcp_port()
+    url = parse_url(f"tcpin:127.0.0.1:{port}")
+    first = make_transport(url, _ignore)
+    await first.start()
+    # Given a station connected, and the daemon closing first (its side goes to TIME_WAIT)
+    _reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    await asyncio.sleep(0.1)
+    await first.close()
+    await asyncio.sleep(0.1)
+    writer.close()
+    # Then a listener without SO_REUSEADDR could not take the port back for a minute ...
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as plain, pytest.raises(OSError):
+        plain.bind(("127.0.0.1", port))
+    # ... and the restarted tcpin link can
+    again = make_transport(url, _ignore)
+    try:
+        await again.start()
+        # while a plain socket asking for SO_REUSEADDR still cannot share the listening port
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as other:
+            other.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            with pytest.raises(OSError):
+                other.bind(("127.0.0.1", port))
+                other.listen()
+    finally:
+        await again.close()
+
+
 async def test_a_second_daemon_link_on_the_same_port_fails_at_start(free_udp_port: Callable[[], int]) -> None:
     port = free_udp_port()
     a = MavlinkConnection(LinkConfig(url=f"udpin:127.0.0.1:{port}"), Bus())
