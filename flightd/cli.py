@@ -204,15 +204,22 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 def cmd_params(args: argparse.Namespace) -> int:
     from flightd.config import Profile
+    from flightd.operator.params import ParamTable
     from flightd.schema import describe
 
-    rows = describe(Profile)
+    # Beside each live-tunable key, the name a ground station lists it under (PARAM_VALUE param_id).
+    names = {p.key: p.name for p in ParamTable(Profile())}
+    rows = [{"key": r["key"], "param": names.get(r["key"]), **r} for r in describe(Profile)]
     if args.json:
         print(json.dumps(rows, default=str))
         return 0
+    print(f"{'key':<40} {'param':<16} {'type':<8} {'default':<24} {'unit':<7} {'range':<16} doc")
     for r in rows:
         rng = "" if r["min"] is None and r["max"] is None else f"[{r['min']}, {r['max']}]"
-        print(f"{r['key']:<40} {r['type']:<8} {r['default']!s:<24} {r['unit']:<7} {rng:<16} {r['doc']}")
+        param = r["param"] or "-"
+        print(
+            f"{r['key']:<40} {param:<16} {r['type']:<8} {r['default']!s:<24} {r['unit']:<7} {rng:<16} {r['doc']}"
+        )
     return 0
 
 
@@ -249,7 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("check", help="validate profiles")
     c.add_argument("profiles", nargs="+")
     c.set_defaults(fn=cmd_check)
-    p = sub.add_parser("params", help="every profile parameter with unit, range and reason")
+    p = sub.add_parser(
+        "params", help="every profile parameter with its MAVLink name (if tunable), unit, range and reason"
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_params)
     args = ap.parse_args(argv)

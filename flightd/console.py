@@ -1,6 +1,7 @@
 """`flightctl`: the operator's console for flightd, over MAVLink.
 
-    flightctl --connect udpout:127.0.0.1:14560              interactive console
+    flightctl                                               interactive console (default --connect:
+                                                            udpout:127.0.0.1:14560, the daemon's operator link)
     flightctl --connect udpout:127.0.0.1:14560 param list --json
     flightctl --connect udpout:127.0.0.1:14560 param set CTL_KP_POS 2.5
     flightctl --connect udpin:127.0.0.1:14550 status        vehicle status on a ground-station port
@@ -50,7 +51,7 @@ from flightd.link.flavours import mode_name
 from flightd.link.modes import MAV_MODE_FLAG_SAFETY_ARMED
 from flightd.link.signing import SigningConfig, SigningError, load_key
 from flightd.link.transport import Transport, make_transport
-from flightd.link.url import UrlError, parse_url
+from flightd.link.url import Scheme, UrlError, parse_url
 from flightd.msgs import Autopilot, ControlMode
 from flightd.operator.commands import (
     FLIGHTD_CMD_ABORT,
@@ -861,13 +862,41 @@ async def interactive(ctx: Context, history_path: Path) -> int:
 # --- entry point -----------------------------------------------------------------------------------
 
 
+def console_url(operator_url: str) -> str:
+    """The URL a console on this machine uses to reach a daemon serving `operator_url`: a listening
+    link is connected to (on loopback when it listens on every address), a connecting one listened for."""
+    u = parse_url(operator_url)
+    host = "127.0.0.1" if u.host in ("", "0.0.0.0") else u.host
+    if u.scheme is Scheme.UDPIN:
+        return f"udpout:{host}:{u.port}"
+    if u.scheme is Scheme.TCPIN:
+        return f"tcp:{host}:{u.port}"
+    if u.scheme is Scheme.UDPOUT:
+        return f"udpin:0.0.0.0:{u.port}"
+    if u.scheme is Scheme.TCP:
+        return f"tcpin:0.0.0.0:{u.port}"
+    return operator_url
+
+
+def default_connect() -> str:
+    """flightctl's default --connect: the operator link of the default profile (not 14550, the
+    autopilot's ground-station port)."""
+    from flightd.config import OperatorSection
+
+    return console_url(OperatorSection().url)
+
+
 def parser() -> argparse.ArgumentParser:
     from flightd.cli import OneLineParser
 
     ap = OneLineParser(
         prog="flightctl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--connect", default="udpin:127.0.0.1:14550", help="MAVLink URL (default: %(default)s)")
+    ap.add_argument(
+        "--connect",
+        default=default_connect(),
+        help="MAVLink URL (default: %(default)s, the daemon's operator link in the default profile)",
+    )
     ap.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for an answer")
     ap.add_argument("--key", help="MAVLink 2 signing key file (raw, hex or passphrase; mode 600)")
     ap.add_argument("--sysid", type=int, default=GCS_SYSTEM_ID, help="our system id (default %(default)s)")

@@ -95,6 +95,18 @@ def test_bad_arguments_get_a_clear_message_and_exit_2(
     assert message in err and "Traceback" not in err
 
 
+def test_the_default_connect_url_is_the_daemon_s_operator_link_of_the_default_profile() -> None:
+    # The default profile's operator link is udpin on 127.0.0.1:14560; flightctl sends there.
+    from flightd.config import OperatorSection
+
+    assert OperatorSection().url == "udpin:127.0.0.1:14560"
+    assert console.parser().parse_args([]).connect == "udpout:127.0.0.1:14560"
+    assert console.console_url("udpin:0.0.0.0:14560") == "udpout:127.0.0.1:14560"
+    assert console.console_url("tcpin:0.0.0.0:5760") == "tcp:127.0.0.1:5760"
+    assert console.console_url("udpout:10.0.0.2:14550") == "udpin:0.0.0.0:14550"
+    assert console.console_url("serial:/dev/ttyUSB0:57600") == "serial:/dev/ttyUSB0:57600"
+
+
 def test_json_flag_is_recognised_after_the_command() -> None:
     args = console.parser().parse_args(
         ["--connect", "udpout:127.0.0.1:1", "param", "set", "X", "-1", "--json"]
