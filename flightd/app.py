@@ -39,6 +39,7 @@ from flightd.operator.server import (
     OperatorServer,
     OperatorServerConfig,
 )
+from flightd.paths import under_state_directory
 from flightd.perception.camera import KannalaBrandtCamera
 from flightd.perception.depth import DepthFusion, NormalEstimation
 from flightd.perception.detector import make_detector
@@ -308,7 +309,9 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
     )
     sensors = make_sensors(profile, bus, clock)
     perception = make_perception(profile, bus, clock=clock) if profile.perception.enabled else None
-    recorder = RecorderTask(bus, profile.record.directory, replay_inputs=profile.record.replay_inputs)
+    # Under the systemd unit a relative directory goes under $STATE_DIRECTORY (/var/lib/flightd).
+    record_dir = under_state_directory(profile.record.directory)
+    recorder = RecorderTask(bus, record_dir, replay_inputs=profile.record.replay_inputs)
     link.raw_listeners.append(recorder.on_mavlink)
     tracking = None
     if profile.perception.enabled:

@@ -199,7 +199,11 @@ class PerceptionSection:
 
 @dataclass(frozen=True)
 class RecordSection:
-    directory: str = param("flights", doc="where recordings (.mcap + .tlog) are written")
+    directory: str = param(
+        "flights",
+        doc="where recordings (.mcap + .tlog) are written; a relative path is under $STATE_DIRECTORY "
+        "when systemd sets it (the unit: /var/lib/flightd/flights), else the working directory",
+    )
     autostart: bool = param(False, doc="start recording at start-up (else: operator record start)")
     replay_inputs: bool = param(
         False,

@@ -11,6 +11,12 @@ autopilot:
   signing:
     key_file: /etc/flightd/signing.key   # chmod 600, owned by the flightd user
     unsigned: reject
+operator:                          # flightctl --connect udpout:DRONE_IP:14560 --key operator.key
+  enabled: true
+  url: udpin:0.0.0.0:14560         # every interface: the operator's laptop on the radio / Wi-Fi link
+  signing:
+    key_file: /etc/flightd/operator.key  # chmod 600, owned by flightd; the console holds a copy
+    unsigned: reject                 # nothing at all for a station without the key
 servo:
   method: auto
   servo_instance: 9

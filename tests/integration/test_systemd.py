@@ -38,6 +38,57 @@ def test_unit_has_the_service_contract():
         assert directive in text, directive
 
 
+# Serial device classes (the major's name in /proc/devices, as DeviceAllow=char-NAME takes it) of the
+# boards a flight controller's UART or USB hangs on.
+SERIAL_CLASSES = {
+    "ttyTHS": "Jetson UART (/dev/ttyTHS*)",
+    "ttyAMA": "Raspberry Pi PL011 UART (/dev/ttyAMA*)",
+    "ttyS": "Raspberry Pi mini UART, x86 8250 (/dev/ttyS*)",
+    "ttyUSB": "USB serial adapter (/dev/ttyUSB*)",
+    "ttyACM": "flight controller on USB (/dev/ttyACM*)",
+}
+
+
+def _device_allow(text: str) -> dict[str, str]:
+    out = {}
+    for line in text.splitlines():
+        if line.startswith("DeviceAllow="):
+            spec, _, access = line.removeprefix("DeviceAllow=").partition(" ")
+            out[spec] = access.strip()
+    return out
+
+
+def test_unit_allows_the_serial_devices_of_jetson_raspberry_pi_and_usb():
+    allowed = _device_allow(UNIT.read_text())
+    for name, what in SERIAL_CLASSES.items():
+        assert allowed.get(f"char-{name}") == "rw", f"DeviceAllow=char-{name} rw missing: {what}"
+
+
+def test_every_serial_device_a_profile_names_is_allowed_by_the_unit():
+    import re
+
+    from flightd.config import load_profile
+    from flightd.link.url import Scheme, parse_url
+
+    allowed = _device_allow(UNIT.read_text())
+    for path in sorted((REPO_ROOT / "profiles").glob("*.yaml")):
+        p = load_profile(path)
+        for url in (p.autopilot.url, p.operator.url):
+            u = parse_url(url)
+            if u.scheme is Scheme.SERIAL:
+                cls = re.sub(r"\d+$", "", Path(u.device).name)
+                assert allowed.get(f"char-{cls}") == "rw", f"{path.name}: {u.device} not in DeviceAllow"
+
+
+def test_the_state_directory_is_writable_and_the_daemon_is_told_where_it_is():
+    text = UNIT.read_text()
+    assert "StateDirectory=flightd" in text
+    rw = next(line for line in text.splitlines() if line.startswith("ReadWritePaths="))
+    assert "/var/lib/flightd" in rw.split("=", 1)[1].split()
+    # systemd sets $STATE_DIRECTORY for a unit with StateDirectory=; nothing may override it
+    assert "STATE_DIRECTORY=" not in (REPO_ROOT / "systemd" / "flightd.env").read_text()
+
+
 def test_systemd_analyze_verify_passes(tmp_path):
     # The shipped unit names the install location; point it at this checkout's entry point to verify it here.
     analyze = shutil.which("systemd-analyze")
