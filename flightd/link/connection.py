@@ -48,7 +48,7 @@ from flightd.link.odometry import OdometryComposer, message_time_s
 from flightd.link.signing import SigningConfig
 from flightd.link.timesync import Verdict
 from flightd.link.transport import Transport, _ReconnectingStream, make_transport
-from flightd.link.url import LinkUrl, parse_url
+from flightd.link.url import LinkUrl, Scheme, parse_url
 from flightd.log import get_logger
 from flightd.msgs import Autopilot, ContactSensor, LinkStatus, Odometry, ServoState, Setpoint, VehicleStatus
 from flightd.operator.statustext import Reassembler
@@ -63,6 +63,7 @@ STREAM_SLOW_WARN_S = 60.0  # odometry below the requested rate this long is wort
 WAIT_LOG_PERIOD_S = 5.0  # local seconds between "waiting for autopilot heartbeat" lines
 FOREIGN_LOG_PERIOD_S = 5.0  # local seconds between lines about ignored frames (with counts)
 MAX_FOREIGN_SOURCES = 256  # distinct other sources each named once in the log (bounds the memory)
+MAX_SOURCES_NAMED = 8  # sources heard before the autopilot, named in "waiting" lines
 COMMAND_ACK_TIMEOUT_S = 1.5  # per attempt; PX4 and ArduPilot answer within a few ms
 COMMAND_RETRIES = 3
 LINK_STATUS_PERIOD_S = 1.0
@@ -177,6 +178,7 @@ class MavlinkConnection:
         self.vehicle: VehicleStatus | None = None
         self._landed_state = 0
         self._heard = asyncio.Event()
+        self._heard_before_identity: set[tuple[int, int]] = set()  # (system, component) of others
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._timesync_pending: dict[int, float] = {}
         self._listeners: list[Callable[[Any], None]] = []
@@ -259,6 +261,8 @@ class MavlinkConnection:
             ident = identify(msg, key, self.config.target_system, self.config.target_component)
             if ident is None:
                 self.dropped["before_identity"] += 1
+                if len(self._heard_before_identity) < MAX_SOURCES_NAMED:
+                    self._heard_before_identity.add((msg.get_srcSystem(), msg.get_srcComponent()))
                 return
             self._identified(ident, peer)
         elif not self._is_from_autopilot(msg, key) and (
@@ -549,6 +553,7 @@ class MavlinkConnection:
             autopilot=None if ident is None else f"{ident.system}/{ident.component}@{_address(ident.peer)}",
             rx_messages=self.codec.stats.rx_messages,
             ignored=sum(self.dropped.values()) + self.transport.rx_foreign,
+            why=self.waiting_for(),
         )
 
     def _log_foreign_datagrams(self) -> None:
@@ -737,6 +742,36 @@ class MavlinkConnection:
                 return result
             break
         raise LinkError(name, _enum_name("MAV_RESULT", result) if result >= 0 else "NO_ACK")
+
+    def waiting_for(self) -> str:
+        """Why no autopilot heartbeat is heard, in an operator's words ("" while connected)."""
+        if self.connected:
+            return ""
+        url = str(self.url)
+        if self.transport.open_error:
+            return f"{url}: {self.transport.open_error}"
+        ident = self.identity
+        if ident is not None:
+            return f"autopilot {ident.system}/{ident.component} on {url} silent since the link was lost"
+        stats = self.codec.stats
+        if self.rx_datagrams == 0:
+            if self.url.scheme is Scheme.SERIAL:
+                return (
+                    f"no heartbeat on {url}: device open, nothing received "
+                    "(wiring, or MAVLink not enabled on that autopilot port?)"
+                )
+            return f"no heartbeat on {url}: nothing received (autopilot not started, or sending elsewhere?)"
+        if stats.rx_messages == 0:
+            return (
+                f"no heartbeat on {url}: {stats.rx_bytes} bytes received, no valid MAVLink frame "
+                f"({stats.rx_errors} bad: wrong baud rate, or signed with another key?)"
+            )
+        heard = ", ".join(f"{s}/{c}" for s, c in sorted(self._heard_before_identity)) or "none"
+        return (
+            f"no flight controller heartbeat on {url}: {self.dropped['before_identity']} frames heard "
+            f"from {heard} (system/component), none a flight controller"
+            + (f" of system {self.config.target_system}" if self.config.target_system else "")
+        )
 
     def status(self) -> dict[str, Any]:
         return {

@@ -51,6 +51,28 @@ class LinkBindError(OSError):
         return str(self.strerror)
 
 
+def describe_open_error(url: LinkUrl, e: BaseException) -> str:
+    """Why a stream link did not open, in an operator's words (pyserial's SerialException is an
+    OSError carrying the errno)."""
+    code = getattr(e, "errno", None)
+    where = url.device if url.scheme is Scheme.SERIAL else f"{url.host}:{url.port}"
+    if isinstance(e, TimeoutError):
+        return f"connecting to {where} timed out"
+    if code == errno.ENOENT:
+        return f"device {where} missing (not plugged in, or another name: ls /dev/tty*)"
+    if code in (errno.EACCES, errno.EPERM):
+        return (
+            f"permission denied on {where} (the user needs the dialout group; "
+            "under systemd the device class must be in the unit's DeviceAllow)"
+        )
+    if code == errno.EBUSY:
+        return f"{where} busy (another program holds it: a console on the UART?)"
+    if code == errno.ECONNREFUSED:
+        return f"connection refused by {where} (nothing listens there)"
+    text = getattr(e, "strerror", None) or str(e) or type(e).__name__
+    return f"{where}: {text}"
+
+
 class Transport:
     """Base: counters and the callback; subclasses implement `start`, `send`, `close`."""
 
@@ -64,6 +86,7 @@ class Transport:
         self.last_foreign_peer: Any = None
         self.connects = 0
         self.connected = asyncio.Event()
+        self.open_error = ""  # stream links: why the last open failed ("" while up or not tried)
 
     def peer_key(self, peer: Any) -> Any:
         """What identifies the sender of bytes delivered with `peer` (None: the only one there is)."""
@@ -233,13 +256,20 @@ class _ReconnectingStream(Transport):
                 self._lost.clear()
                 self._proto = await self._open()
                 self.connects += 1
+                self.open_error = ""
                 self.connected.set()
                 log.info("link transport up", url=str(self.url), connects=self.connects)
                 backoff = RECONNECT_MIN_S
                 await self._lost.wait()
                 log.warning("link transport lost", url=str(self.url))
             except (OSError, TimeoutError) as e:
-                log.debug("link transport connect failed", url=str(self.url), error=str(e))
+                why = describe_open_error(self.url, e)
+                # Said at info when the reason is new; the retries behind it at debug.
+                if why != self.open_error:
+                    log.info("link transport cannot open", url=str(self.url), why=why)
+                else:
+                    log.debug("link transport connect failed", url=str(self.url), error=str(e))
+                self.open_error = why
             self.connected.clear()
             self._proto = None
             if self._closing:

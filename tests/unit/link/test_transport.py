@@ -4,6 +4,7 @@ the peer the connection identified."""
 from __future__ import annotations
 
 import asyncio
+import errno
 import socket
 from collections.abc import Callable
 from typing import Any
@@ -12,7 +13,7 @@ import pytest
 
 from flightd.bus import Bus
 from flightd.link.connection import LinkConfig, MavlinkConnection
-from flightd.link.transport import LinkBindError, UdpTransport, make_transport
+from flightd.link.transport import LinkBindError, UdpTransport, describe_open_error, make_transport
 from flightd.link.url import parse_url
 
 
@@ -149,3 +150,27 @@ async def test_udpin_locked_to_a_peer_drops_and_counts_everyone_else(
     finally:
         for t in (a, b, server):
             await t.close()
+
+
+@pytest.mark.parametrize(
+    ("url", "err", "words"),
+    [
+        ("serial:/dev/ttyAMA0:921600", OSError(errno.ENOENT, "No such file"), ["/dev/ttyAMA0", "missing"]),
+        (
+            "serial:/dev/ttyTHS1:921600",
+            OSError(errno.EACCES, "Permission denied"),
+            ["/dev/ttyTHS1", "permission denied", "dialout", "DeviceAllow"],
+        ),
+        ("serial:/dev/ttyS0:57600", OSError(errno.EBUSY, "busy"), ["/dev/ttyS0", "busy"]),
+        (
+            "tcp:127.0.0.1:5760",
+            ConnectionRefusedError(errno.ECONNREFUSED, "refused"),
+            ["127.0.0.1:5760", "refused"],
+        ),
+        ("tcp:10.0.0.2:5760", TimeoutError(), ["10.0.0.2:5760", "timed out"]),
+    ],
+)
+def test_an_open_error_is_told_in_an_operator_s_words(url: str, err: BaseException, words: list[str]) -> None:
+    text = describe_open_error(parse_url(url), err)
+    for w in words:
+        assert w in text, text
