@@ -5,7 +5,8 @@ and a plain pymavlink client posing as QGroundControl (system 255, component 190
 heartbeats; QGroundControl itself cannot run headless here) all talk to one udpin link. Each hears
 flightd's heartbeats and telemetry; `flightctl param list --json` completes while MAVProxy is
 attached; MAVProxy's param commands work; and a reply goes to the station that asked only: the
-QGC client hears no COMMAND_ACK or refusal it did not ask for.
+QGC client hears no COMMAND_ACK or refusal it did not ask for. On a signed link (unsigned input
+rejected) MAVProxy and flightctl with the key work side by side and the unsigned client hears nothing.
 """
 
 from __future__ import annotations
@@ -125,6 +126,52 @@ async def test_mavproxy_flightctl_and_a_qgc_client_share_the_operator_link(tmp_p
         mark = len(qgc.heard)
         qgc.send(qgc.mav.param_request_read_encode(1, FLIGHTD_COMP, b"CTL_KD_VEL", -1))
         await qgc.wait_count("PARAM_VALUE", 1, after=mark)
+    finally:
+        qgc.close()
+        if mavproxy is not None:
+            await mavproxy.stop()
+        await daemon.stop()
+        await sim.stop()
+
+
+async def test_on_a_signed_link_an_unsigned_qgc_client_gets_nothing_while_signed_stations_work(
+    tmp_path: Path,
+) -> None:
+    passphrase = "flightd-sitl-key"  # MAVProxy's `signing key` takes one word
+    key = tmp_path / "operator.key"
+    key.write_text(passphrase)
+    key.chmod(0o600)
+    ports = SitlPorts.pick()
+    sim = await start_sim(ports, speed=1.0, seed=7)
+    daemon = await start_daemon(
+        ports,
+        overrides=(
+            HOLD_PLAN,
+            "control.auto_engage=false",
+            f"operator.signing.key_file={key}",
+            "operator.signing.unsigned=reject",
+        ),
+    )
+    url = f"udpout:127.0.0.1:{ports.operator}"
+    qgc = PoseAsQgc()  # unsigned
+    mavproxy: MavProxy | None = None
+    try:
+        await daemon.wait_event("operator link open", 30)
+        await daemon.wait_event("odometry streaming", 60)
+        await qgc.open(ports.operator)
+        mavproxy = await MavProxy.start(url, tmp_path, "--cmd", f"signing key {passphrase}")
+        await mavproxy.wait_for(r"Received \d+ parameters")
+        # flightctl with the key lists the parameters while MAVProxy is attached
+        rc, out, err = await flightctl(url, "--key", str(key), "param", "list", "--json")
+        assert rc == 0, err
+        assert "CTL_KP_POS" in [r["name"] for r in json.loads(out)]
+        mavproxy.send("param set CTL_KD_VEL 2.7")
+        await daemon.wait_event("parameter set", STEP_TIMEOUT_S, name="CTL_KD_VEL")
+        assert await mavproxy.shown_value("CTL_KD_VEL", 2.7) == pytest.approx(2.7)
+        # The unsigned QGC client, sending heartbeats all along, heard nothing at all
+        qgc.send(qgc.mav.param_request_list_encode(1, FLIGHTD_COMP))
+        await asyncio.sleep(2.0)
+        assert qgc.heard == []
     finally:
         qgc.close()
         if mavproxy is not None:
