@@ -759,6 +759,12 @@ def top_text(data: dict[str, Any]) -> str:
             lines.append("")
             lines.append(f"{section}:")
             lines.extend(f"  {k:<20} {v}" for k, v in stats.items() if not isinstance(v, dict | list))
+            for c in stats.get("clients", []):  # the operator link's ground stations
+                if isinstance(c, dict):
+                    signed = "signed" if c.get("signed") else "unsigned"
+                    lines.append(
+                        f"  station {c.get('station')!s:<21} {signed:<8} rx {c.get('rx')} age {c.get('age_s')} s"
+                    )
     latency = data.get("latency")
     if isinstance(latency, dict) and latency.get("stages"):
         lines.append("")

@@ -303,3 +303,19 @@ async def test_interactive_console_runs_commands_and_reports_bad_ones(
         assert "param set CTL_KP_POS 1.5" in (tmp_path / "history").read_text()
         cmd = bus.queue("operator_commands").get_nowait()
         assert cmd is not None and cmd.kind is OperatorCommandKind.ENGAGE
+
+
+def test_top_lists_the_operator_link_s_ground_stations() -> None:
+    text = console.top_text(
+        {
+            "operator_link": {
+                "url": "udpin:0.0.0.0:14560",
+                "clients": [
+                    {"station": "10.0.0.5:14550", "signed": True, "rx": 40, "age_s": 0.4},
+                    {"station": "127.0.0.1:41000", "signed": False, "rx": 3, "age_s": 2.0},
+                ],
+            }
+        }
+    )
+    assert "station 10.0.0.5:14550" in text and "signed   rx 40" in text
+    assert "station 127.0.0.1:41000" in text and "unsigned rx 3" in text
