@@ -188,7 +188,8 @@ class App:
             if self.notifier.watchdog_s and gate.should_feed(self.control.steps):
                 self.notifier.watchdog()
             st = self.control.status()
-            text = f"{st['mode']}: {st['reason']} (link {'up' if self.link.connected else 'down'})"
+            why = self.link.waiting_for()  # systemctl status shows why the autopilot is not heard
+            text = f"{st['mode']}: {st['reason']} (link {'up' if self.link.connected else 'down: ' + why})"
             if text != last_status:
                 self.notifier.status(text)
                 last_status = text

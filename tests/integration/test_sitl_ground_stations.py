@@ -112,7 +112,9 @@ async def test_mavproxy_flightctl_and_a_qgc_client_share_the_operator_link(tmp_p
         mark = mavproxy.mark()
         mavproxy.send("param show CTL_KP_POS")
         await mavproxy.wait_for(r"\bCTL_KP_POS\s+\S", after=mark)
-        assert not any(re.search(r"\bno link\b", line, re.I) for line in mavproxy.lines), mavproxy.lines
+        assert not any(re.search(r"\bno link\b|link \d+ down", line, re.I) for line in mavproxy.lines), (
+            mavproxy.lines
+        )
         # Replies went to the asker only: the QGC client heard no refusal and no PARAM_VALUE flood
         refusals = [
             m for m in qgc.heard[qgc_mark:] if m.get_type() == "STATUSTEXT" and "LIM_MAX_ACC" in str(m.text)

@@ -164,5 +164,9 @@ def test_daemon_sends_ready_status_and_watchdog(tmp_path):
     assert any(g.startswith("READY=1") for g in got), got
     assert sum("WATCHDOG=1" in g for g in got) >= 3, got
     assert any(g.startswith("STATUS=") and "waiting" in g for g in got), got
+    # systemctl status says why the autopilot is not heard
+    assert any(
+        g.startswith("STATUS=") and f"udpin:127.0.0.1:{port}" in g and "nothing received" in g for g in got
+    ), got
     assert any("STOPPING=1" in g for g in got), got
     assert proc.returncode == 0
