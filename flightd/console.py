@@ -1,6 +1,7 @@
 """`flightctl`: the operator's console for flightd, over MAVLink.
 
-    flightctl --connect udpout:127.0.0.1:14560              interactive console
+    flightctl                                               interactive console (default --connect:
+                                                            udpout:127.0.0.1:14560, the daemon's operator link)
     flightctl --connect udpout:127.0.0.1:14560 param list --json
     flightctl --connect udpout:127.0.0.1:14560 param set CTL_KP_POS 2.5
     flightctl --connect udpin:127.0.0.1:14550 status        vehicle status on a ground-station port
@@ -50,7 +51,7 @@ from flightd.link.flavours import mode_name
 from flightd.link.modes import MAV_MODE_FLAG_SAFETY_ARMED
 from flightd.link.signing import SigningConfig, SigningError, load_key
 from flightd.link.transport import Transport, make_transport
-from flightd.link.url import UrlError, parse_url
+from flightd.link.url import Scheme, UrlError, parse_url
 from flightd.msgs import Autopilot, ControlMode
 from flightd.operator.commands import (
     FLIGHTD_CMD_ABORT,
@@ -69,6 +70,7 @@ from flightd.operator.params import (
     shortest_float32_decimal,
     to_float32,
 )
+from flightd.operator.statustext import Reassembler as TextReassembler
 from flightd.operator.tunnel import (
     MAX_RESEND,
     PAYLOAD_REPLY,
@@ -122,6 +124,13 @@ def _decode_param_value(value: float, mav_type: int) -> float | int | bool:
     return int(value) if math.isfinite(value) and float(value).is_integer() else value
 
 
+def _raw_text(raw: Any) -> str:
+    """STATUSTEXT.text as sent (a chunk's spaces at its ends belong to the whole text)."""
+    if isinstance(raw, bytes | bytearray):
+        raw = bytes(raw).decode("ascii", "replace")
+    return str(raw).split("\x00", 1)[0]
+
+
 def _text(raw: Any) -> str:
     if isinstance(raw, bytes | bytearray):
         raw = bytes(raw).decode("ascii", "replace")
@@ -153,6 +162,7 @@ class OperatorClient:
         self._request_id = 0
         self._assembly: Reassembler | None = None  # the introspection reply being collected
         self._assembly_error = ""
+        self._texts = TextReassembler()
 
     # --- link -----------------------------------------------------------------------------------
 
@@ -220,7 +230,10 @@ class OperatorClient:
         elif t == "COMMAND_ACK":
             self.acks.append((self.rx, int(m.command), int(m.result)))
         elif t == "STATUSTEXT":
-            self.statustexts.append((self.rx, _text(m.text)))
+            # A text longer than 50 characters arrives in MAVLink 2 chunks: keep it once it is whole.
+            whole = self._texts.feed(m.get_srcSystem(), comp, int(m.id), int(m.chunk_seq), _raw_text(m.text))
+            if whole is not None:
+                self.statustexts.append((self.rx, whole.strip()))
         elif t == "NAMED_VALUE_FLOAT":
             self.telemetry[_text(m.name)] = float(m.value)
         elif t == "TUNNEL" and int(m.payload_type) == PAYLOAD_REPLY and self._assembly is not None:
@@ -746,6 +759,12 @@ def top_text(data: dict[str, Any]) -> str:
             lines.append("")
             lines.append(f"{section}:")
             lines.extend(f"  {k:<20} {v}" for k, v in stats.items() if not isinstance(v, dict | list))
+            for c in stats.get("clients", []):  # the operator link's ground stations
+                if isinstance(c, dict):
+                    signed = "signed" if c.get("signed") else "unsigned"
+                    lines.append(
+                        f"  station {c.get('station')!s:<21} {signed:<8} rx {c.get('rx')} age {c.get('age_s')} s"
+                    )
     latency = data.get("latency")
     if isinstance(latency, dict) and latency.get("stages"):
         lines.append("")
@@ -849,13 +868,41 @@ async def interactive(ctx: Context, history_path: Path) -> int:
 # --- entry point -----------------------------------------------------------------------------------
 
 
+def console_url(operator_url: str) -> str:
+    """The URL a console on this machine uses to reach a daemon serving `operator_url`: a listening
+    link is connected to (on loopback when it listens on every address), a connecting one listened for."""
+    u = parse_url(operator_url)
+    host = "127.0.0.1" if u.host in ("", "0.0.0.0") else u.host
+    if u.scheme is Scheme.UDPIN:
+        return f"udpout:{host}:{u.port}"
+    if u.scheme is Scheme.TCPIN:
+        return f"tcp:{host}:{u.port}"
+    if u.scheme is Scheme.UDPOUT:
+        return f"udpin:0.0.0.0:{u.port}"
+    if u.scheme is Scheme.TCP:
+        return f"tcpin:0.0.0.0:{u.port}"
+    return operator_url
+
+
+def default_connect() -> str:
+    """flightctl's default --connect: the operator link of the default profile (not 14550, the
+    autopilot's ground-station port)."""
+    from flightd.config import OperatorSection
+
+    return console_url(OperatorSection().url)
+
+
 def parser() -> argparse.ArgumentParser:
     from flightd.cli import OneLineParser
 
     ap = OneLineParser(
         prog="flightctl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--connect", default="udpin:127.0.0.1:14550", help="MAVLink URL (default: %(default)s)")
+    ap.add_argument(
+        "--connect",
+        default=default_connect(),
+        help="MAVLink URL (default: %(default)s, the daemon's operator link in the default profile)",
+    )
     ap.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for an answer")
     ap.add_argument("--key", help="MAVLink 2 signing key file (raw, hex or passphrase; mode 600)")
     ap.add_argument("--sysid", type=int, default=GCS_SYSTEM_ID, help="our system id (default %(default)s)")

@@ -4,6 +4,8 @@ A transport moves bytes only; framing is the codec's job. `on_bytes(data, peer)`
 every datagram / stream chunk. `send(data)` never blocks: a datagram link with no peer yet, or a
 stream link that is down, drops the bytes and counts them. Stream transports (tcp, serial)
 reconnect on their own with a capped back-off; `tcpin` serves any number of clients.
+`send_to(data, peer)` sends to one peer of a listening transport (udpin: an address, tcpin: a
+client connection), the key its bytes arrived with: a server answering several stations.
 
 A listening transport (udpin, tcpin) can be locked to one peer (`lock_peer`): from then on it
 hears and answers only that peer (udpin: its address and port; tcpin: that one client
@@ -49,6 +51,28 @@ class LinkBindError(OSError):
         return str(self.strerror)
 
 
+def describe_open_error(url: LinkUrl, e: BaseException) -> str:
+    """Why a stream link did not open, in an operator's words (pyserial's SerialException is an
+    OSError carrying the errno)."""
+    code = getattr(e, "errno", None)
+    where = url.device if url.scheme is Scheme.SERIAL else f"{url.host}:{url.port}"
+    if isinstance(e, TimeoutError):
+        return f"connecting to {where} timed out"
+    if code == errno.ENOENT:
+        return f"device {where} missing (not plugged in, or another name: ls /dev/tty*)"
+    if code in (errno.EACCES, errno.EPERM):
+        return (
+            f"permission denied on {where} (the user needs the dialout group; "
+            "under systemd the device class must be in the unit's DeviceAllow)"
+        )
+    if code == errno.EBUSY:
+        return f"{where} busy (another program holds it: a console on the UART?)"
+    if code == errno.ECONNREFUSED:
+        return f"connection refused by {where} (nothing listens there)"
+    text = getattr(e, "strerror", None) or str(e) or type(e).__name__
+    return f"{where}: {text}"
+
+
 class Transport:
     """Base: counters and the callback; subclasses implement `start`, `send`, `close`."""
 
@@ -62,6 +86,7 @@ class Transport:
         self.last_foreign_peer: Any = None
         self.connects = 0
         self.connected = asyncio.Event()
+        self.open_error = ""  # stream links: why the last open failed ("" while up or not tried)
 
     def peer_key(self, peer: Any) -> Any:
         """What identifies the sender of bytes delivered with `peer` (None: the only one there is)."""
@@ -78,6 +103,11 @@ class Transport:
 
     def send(self, data: bytes) -> None:
         raise NotImplementedError
+
+    def send_to(self, data: bytes, peer: Any) -> None:
+        """Send to one peer of a listening transport (the key its bytes arrived with); a link with
+        one peer sends to that one."""
+        self.send(data)
 
     async def close(self) -> None:
         raise NotImplementedError
@@ -174,7 +204,8 @@ class UdpTransport(Transport):
             return
         self._tr.sendto(data, self.peer)
 
-    def send_to(self, data: bytes, addr: tuple[str, int]) -> None:
+    def send_to(self, data: bytes, peer: Any) -> None:
+        addr = (peer[0], peer[1])
         if self._tr is None or self._tr.is_closing():
             self.tx_dropped += 1
             return
@@ -225,13 +256,20 @@ class _ReconnectingStream(Transport):
                 self._lost.clear()
                 self._proto = await self._open()
                 self.connects += 1
+                self.open_error = ""
                 self.connected.set()
                 log.info("link transport up", url=str(self.url), connects=self.connects)
                 backoff = RECONNECT_MIN_S
                 await self._lost.wait()
                 log.warning("link transport lost", url=str(self.url))
             except (OSError, TimeoutError) as e:
-                log.debug("link transport connect failed", url=str(self.url), error=str(e))
+                why = describe_open_error(self.url, e)
+                # Said at info when the reason is new; the retries behind it at debug.
+                if why != self.open_error:
+                    log.info("link transport cannot open", url=str(self.url), why=why)
+                else:
+                    log.debug("link transport connect failed", url=str(self.url), error=str(e))
+                self.open_error = why
             self.connected.clear()
             self._proto = None
             if self._closing:
@@ -353,6 +391,13 @@ class TcpServerTransport(Transport):
     def local_address(self) -> tuple[str, int]:
         assert self._server is not None
         return self._server.sockets[0].getsockname()[:2]  # type: ignore[no-any-return]
+
+    def send_to(self, data: bytes, peer: Any) -> None:
+        """Write to one client connection (as delivered to on_bytes), if it is still open."""
+        if peer not in self._clients or peer.is_closing():
+            self.tx_dropped += 1
+            return
+        peer.write(data)
 
     def send(self, data: bytes) -> None:
         if self._locked is not None or not self.learn_peer:

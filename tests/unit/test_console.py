@@ -95,6 +95,18 @@ def test_bad_arguments_get_a_clear_message_and_exit_2(
     assert message in err and "Traceback" not in err
 
 
+def test_the_default_connect_url_is_the_daemon_s_operator_link_of_the_default_profile() -> None:
+    # The default profile's operator link is udpin on 127.0.0.1:14560; flightctl sends there.
+    from flightd.config import OperatorSection
+
+    assert OperatorSection().url == "udpin:127.0.0.1:14560"
+    assert console.parser().parse_args([]).connect == "udpout:127.0.0.1:14560"
+    assert console.console_url("udpin:0.0.0.0:14560") == "udpout:127.0.0.1:14560"
+    assert console.console_url("tcpin:0.0.0.0:5760") == "tcp:127.0.0.1:5760"
+    assert console.console_url("udpout:10.0.0.2:14550") == "udpin:0.0.0.0:14550"
+    assert console.console_url("serial:/dev/ttyUSB0:57600") == "serial:/dev/ttyUSB0:57600"
+
+
 def test_json_flag_is_recognised_after_the_command() -> None:
     args = console.parser().parse_args(
         ["--connect", "udpout:127.0.0.1:1", "param", "set", "X", "-1", "--json"]
@@ -168,6 +180,19 @@ async def test_refused_param_set_exits_1_with_flightds_reason(
         err = capsys.readouterr().err
         assert "LIM_MAX_ACC=-1 outside [0.1, 20]" in err and "Traceback" not in err
         assert table.get("LIM_MAX_ACC") == 3.0
+
+
+async def test_a_refusal_longer_than_one_statustext_is_shown_whole(
+    free_udp_port: Callable[[], int], capsys: pytest.CaptureFixture[str]
+) -> None:
+    port = free_udp_port()
+    async with daemon(port):
+        # Given a refusal whose reason is longer than STATUSTEXT's 50 characters (sent in chunks)
+        ok, reason = ParamTable(Profile()).set("DET_MIN_AREA", 600.0)
+        assert not ok and len(reason) > 50
+        # flightctl prints it whole
+        assert await flightctl(port, "param", "set", "DET_MIN_AREA", "600") == console.EXIT_FAILED
+        assert reason in capsys.readouterr().err
 
 
 async def test_unknown_parameter_and_bad_value_messages(
@@ -278,3 +303,19 @@ async def test_interactive_console_runs_commands_and_reports_bad_ones(
         assert "param set CTL_KP_POS 1.5" in (tmp_path / "history").read_text()
         cmd = bus.queue("operator_commands").get_nowait()
         assert cmd is not None and cmd.kind is OperatorCommandKind.ENGAGE
+
+
+def test_top_lists_the_operator_link_s_ground_stations() -> None:
+    text = console.top_text(
+        {
+            "operator_link": {
+                "url": "udpin:0.0.0.0:14560",
+                "clients": [
+                    {"station": "10.0.0.5:14550", "signed": True, "rx": 40, "age_s": 0.4},
+                    {"station": "127.0.0.1:41000", "signed": False, "rx": 3, "age_s": 2.0},
+                ],
+            }
+        }
+    )
+    assert "station 10.0.0.5:14550" in text and "signed   rx 40" in text
+    assert "station 127.0.0.1:41000" in text and "unsigned rx 3" in text

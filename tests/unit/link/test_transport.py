@@ -4,6 +4,7 @@ the peer the connection identified."""
 from __future__ import annotations
 
 import asyncio
+import errno
 import socket
 from collections.abc import Callable
 from typing import Any
@@ -12,7 +13,7 @@ import pytest
 
 from flightd.bus import Bus
 from flightd.link.connection import LinkConfig, MavlinkConnection
-from flightd.link.transport import LinkBindError, UdpTransport, make_transport
+from flightd.link.transport import LinkBindError, UdpTransport, describe_open_error, make_transport
 from flightd.link.url import parse_url
 
 
@@ -58,6 +59,38 @@ def test_no_listening_socket_sets_so_reuseaddr_on_udp(free_udp_port: Callable[[]
             await tr.close()
 
     asyncio.run(run())
+
+
+async def test_tcpin_keeps_so_reuseaddr_to_rebind_after_a_restart_and_still_owns_its_port(
+    free_tcp_port: Callable[[], int],
+) -> None:
+    # tcpin sets SO_REUSEADDR. On a TCP listener (Linux) that only lets a restarted daemon bind
+    # while connections it closed linger in TIME_WAIT; a second listener still fails (test above).
+    port = free_tcp_port()
+    url = parse_url(f"tcpin:127.0.0.1:{port}")
+    first = make_transport(url, _ignore)
+    await first.start()
+    # Given a station connected, and the daemon closing first (its side goes to TIME_WAIT)
+    _reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    await asyncio.sleep(0.1)
+    await first.close()
+    await asyncio.sleep(0.1)
+    writer.close()
+    # Then a listener without SO_REUSEADDR could not take the port back for a minute ...
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as plain, pytest.raises(OSError):
+        plain.bind(("127.0.0.1", port))
+    # ... and the restarted tcpin link can
+    again = make_transport(url, _ignore)
+    try:
+        await again.start()
+        # while a plain socket asking for SO_REUSEADDR still cannot share the listening port
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as other:
+            other.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            with pytest.raises(OSError):
+                other.bind(("127.0.0.1", port))
+                other.listen()
+    finally:
+        await again.close()
 
 
 async def test_a_second_daemon_link_on_the_same_port_fails_at_start(free_udp_port: Callable[[], int]) -> None:
@@ -117,3 +150,27 @@ async def test_udpin_locked_to_a_peer_drops_and_counts_everyone_else(
     finally:
         for t in (a, b, server):
             await t.close()
+
+
+@pytest.mark.parametrize(
+    ("url", "err", "words"),
+    [
+        ("serial:/dev/ttyAMA0:921600", OSError(errno.ENOENT, "No such file"), ["/dev/ttyAMA0", "missing"]),
+        (
+            "serial:/dev/ttyTHS1:921600",
+            OSError(errno.EACCES, "Permission denied"),
+            ["/dev/ttyTHS1", "permission denied", "dialout", "DeviceAllow"],
+        ),
+        ("serial:/dev/ttyS0:57600", OSError(errno.EBUSY, "busy"), ["/dev/ttyS0", "busy"]),
+        (
+            "tcp:127.0.0.1:5760",
+            ConnectionRefusedError(errno.ECONNREFUSED, "refused"),
+            ["127.0.0.1:5760", "refused"],
+        ),
+        ("tcp:10.0.0.2:5760", TimeoutError(), ["10.0.0.2:5760", "timed out"]),
+    ],
+)
+def test_an_open_error_is_told_in_an_operator_s_words(url: str, err: BaseException, words: list[str]) -> None:
+    text = describe_open_error(parse_url(url), err)
+    for w in words:
+        assert w in text, text
