@@ -44,7 +44,10 @@ from flightd.perception.depth import DepthFusion, NormalEstimation
 from flightd.perception.detector import make_detector
 from flightd.perception.extrinsics import RigExtrinsics
 from flightd.perception.task import PerceptionTask
+from flightd.record.live import LiveServer
+from flightd.record.publish import RecordSettings
 from flightd.record.task import RecorderTask
+from flightd.record.timebase import UnixTime
 from flightd.schema import ConfigError
 from flightd.sensors.sources import (
     OpenCVCamera,
@@ -214,6 +217,12 @@ class App:
         await self.open()  # binds now: a port clash refuses start-up
         if self.recorder is not None and self.profile.record.autostart:
             self.recorder.start()
+        if self.recorder is not None and self.profile.live.enabled:
+            try:
+                self.recorder.start_live()
+            except (OSError, RuntimeError) as e:  # the SDK raises RuntimeError for a bind failure
+                live = self.profile.live
+                raise ConfigError(f"live.port {live.host}:{live.port}: {e}") from None
         self.notifier.ready(f"waiting for autopilot on {self.profile.autopilot.url}")
         try:
             async with asyncio.TaskGroup() as tg:
@@ -254,7 +263,7 @@ class App:
                     t.cancel()
         finally:
             if self.recorder is not None:
-                await self.recorder.stop()
+                await self.recorder.close()
             with contextlib.suppress(Exception):
                 await self.link.close()
             if self.operator is not None:
@@ -308,8 +317,6 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
     )
     sensors = make_sensors(profile, bus, clock)
     perception = make_perception(profile, bus, clock=clock) if profile.perception.enabled else None
-    recorder = RecorderTask(bus, profile.record.directory, replay_inputs=profile.record.replay_inputs)
-    link.raw_listeners.append(recorder.on_mavlink)
     tracking = None
     if profile.perception.enabled:
         p = profile.perception
@@ -322,6 +329,8 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
             math.radians(profile.servo.initial_angle_deg),
             clock=clock,
         )
+    recorder = make_recorder(profile, bus, clock, link, tracking, mission)
+    link.raw_listeners.append(recorder.on_mavlink)
     operator = (
         make_operator(
             profile, bus, clock, control, recorder, link=link, perception=perception, tracking=tracking
@@ -352,6 +361,40 @@ def build(profile: Profile, *, clock: LinkClock | None = None) -> App:
     if isinstance(clock, LockstepClock):
         app.lockstep = make_lockstep(profile, clock, link, app)
     return app
+
+
+def make_recorder(
+    profile: Profile,
+    bus: Bus,
+    clock: LinkClock,
+    link: MavlinkConnection,
+    tracking: TrackingTask | None,
+    mission: MissionController | None,
+) -> RecorderTask:
+    """The recorder and live view: Unix time on the autopilot's clock, the rig's transforms, the
+    rectified camera, the tracker's tracks and the mission's policies beside the bus topics."""
+    unix = UnixTime(clock, lambda: link.unix_offset_s)
+    lv = profile.live
+    live = LiveServer(None, lv.host, lv.port, lv.backlog) if lv.enabled else None  # type: ignore[arg-type]
+
+    def policies() -> tuple[float, dict[str, Any]] | None:
+        view = mission.policies_view() if mission is not None else None
+        return (clock.now_s(), view) if view and view.get("policies") else None
+
+    return RecorderTask(
+        bus,
+        profile.record.directory,
+        replay_inputs=profile.record.replay_inputs,
+        settings=RecordSettings.of(profile.record),
+        rig=RigExtrinsics(profile.perception.rig),
+        lens=camera_model(profile),
+        now_ns=unix.now_ns,
+        unix_offset_s=unix.offset,
+        arm_angle_rad=math.radians(profile.servo.initial_angle_deg),
+        tracks=tracking.tracker.tracks if tracking is not None else None,
+        policies=policies if mission is not None else None,
+        live=live,
+    )
 
 
 def check_lockstep(profile: Profile) -> None:

@@ -206,6 +206,42 @@ class RecordSection:
         doc="also write every camera and ToF frame losslessly (raw arrays, zstd chunks) so "
         "`flightd replay` reruns perception bit for bit; large files",
     )
+    image_rate_hz: float = param(
+        10.0, "Hz", 0.1, 240.0, "camera images written (and served live) at most this often, sensor time"
+    )
+    image_scale: float = param(
+        0.5, "", 0.05, 1.0, "rectified pinhole image size as a fraction of the camera's (both axes)"
+    )
+    jpeg_quality: int = param(75, "", 10, 100, "JPEG quality of the recorded and live images")
+    tof_rate_hz: float = param(5.0, "Hz", 0.1, 240.0, "ToF point clouds written at most this often")
+    tof_stride: int = param(
+        4, "px", 1, 64, "ToF cloud downsampling: every n-th pixel of every n-th row (1: every point)"
+    )
+    tf_rate_hz: float = param(50.0, "Hz", 1.0, 1000.0, "transform tree (/tf) at most this often")
+    scene_rate_hz: float = param(
+        10.0, "Hz", 0.5, 200.0, "3D scene (/scene: wall, target, tip) at most this often"
+    )
+
+
+@dataclass(frozen=True)
+class LiveSection:
+    enabled: bool = param(
+        False, doc="serve the recorder's channels live over the Foxglove WebSocket protocol"
+    )
+    host: str = param("127.0.0.1", doc="address the live server binds to (loopback unless set)")
+    port: int = param(8765, "", 0, 65535, "TCP port of the live server (0: any free port, logged)")
+    backlog: int = param(
+        64, "", 4, 65536, "messages queued per client; beyond it the oldest are dropped (a slow client)"
+    )
+
+    def validate(self) -> None:
+        import ipaddress
+
+        try:
+            ipaddress.ip_address(self.host)
+        except ValueError:
+            if not self.host or any(c.isspace() for c in self.host) or len(self.host) > 253:
+                raise ConfigError(f"{self.host!r} is not an IP address or host name", key="host") from None
 
 
 @dataclass(frozen=True)
@@ -268,6 +304,7 @@ class Profile:
         MissionControlConfig, "how the mission reads contact and the wall plane, shapes its setpoints"
     )
     record: RecordSection = section(RecordSection, "flight recorder")
+    live: LiveSection = section(LiveSection, "live view: the recorder's channels over Foxglove WebSocket")
     operator: OperatorSection = section(OperatorSection, "operator link: parameters, commands, status")
     log: LogSection = section(LogSection)
     vision_odometry: VisionOdometryConfig = section(

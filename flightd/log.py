@@ -2,11 +2,31 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
+from collections.abc import Callable
+from typing import Any
 
 import structlog
+
+# Where each log event also goes (the recorder's /log channel); None: nowhere. One per process,
+# set by the recorder while it runs: the process's structlog configuration is global too.
+_event_sink: Callable[[dict[str, Any]], None] | None = None
+
+
+def set_event_sink(sink: Callable[[dict[str, Any]], None] | None) -> None:
+    global _event_sink
+    _event_sink = sink
+
+
+def _forward(_logger: Any, _method: str, event: dict[str, Any]) -> dict[str, Any]:
+    sink = _event_sink
+    if sink is not None:
+        with contextlib.suppress(Exception):  # a recorder fault must never break logging
+            sink(dict(event))
+    return event
 
 
 def configure_logging(level: str = "info", *, json: bool | None = None, component: str = "flightd") -> None:
@@ -24,6 +44,7 @@ def configure_logging(level: str = "info", *, json: bool | None = None, componen
         structlog.contextvars.merge_contextvars,
         structlog.processors.add_log_level,
         structlog.processors.TimeStamper(fmt="iso", utc=True),
+        _forward,
     ]
     renderer: structlog.types.Processor
     if json:

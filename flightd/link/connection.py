@@ -174,6 +174,8 @@ class MavlinkConnection:
         self.last_setpoint_sent_local_s = float("-inf")
         self.vehicle: VehicleStatus | None = None
         self._landed_state = 0
+        # Unix s - boot s from the autopilot's SYSTEM_TIME (None: not heard, or it has no Unix time)
+        self.unix_offset_s: float | None = None
         self._heard = asyncio.Event()
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._timesync_pending: dict[int, float] = {}
@@ -290,6 +292,11 @@ class MavlinkConnection:
             return
         if kind == "EXTENDED_SYS_STATE":
             self._landed_state = int(msg.landed_state)
+            return
+        if kind == "SYSTEM_TIME":
+            # 0: the autopilot has no Unix time yet (ArduPilot before GPS time)
+            if int(msg.time_unix_usec) > 0:
+                self.unix_offset_s = msg.time_unix_usec * 1e-6 - msg.time_boot_ms * 1e-3
             return
         if kind == "STATUSTEXT":
             text = msg.text.decode(errors="replace") if isinstance(msg.text, bytes) else str(msg.text)

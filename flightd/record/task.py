@@ -1,20 +1,26 @@
-"""The recorder task: one reader per bus topic writes every value it sees to MCAP; JPEG encoding and
-file writes run in a single worker thread so publishers never wait on the disk.
+"""The recorder task: one reader per bus topic hands every value it sees to the Foxglove publisher
+(flightd.record.publish) in a single worker thread, which writes the MCAP file and feeds the live
+WebSocket server (flightd.record.live); publishers never wait on the disk or a client.
 
-Subscribes: every topic named in the profile (default: all perception, control and link topics).
-Values a topic replaced before the recorder read them are counted as dropped on that topic.
+Subscribes: every topic named in the profile (default: all perception, control and link topics),
+while recording or serving live. Values a topic replaced before the recorder read them are
+counted as dropped on that topic. Besides the bus: the tracker's live tracks with each detection
+(`tracks()`, read on the loop), the mission's policies view at POLICIES_RATE_HZ (`policies()`), and
+the daemon's structlog lines (`log_event`, from any thread).
 
 The readers hand each message to the writer thread's FIFO and go straight back to their topic, so
-a slow camera frame (JPEG + lossless replay copy) never makes the 200 Hz odometry reader miss
-samples, and the file keeps the order in which messages arrived. The FIFO is bounded
+a slow camera frame (rectify + JPEG + lossless replay copy) never makes the 200 Hz odometry reader
+miss samples, and the file keeps the order in which messages arrived. The FIFO is bounded
 (MAX_PENDING messages, of which at most MAX_PENDING_FRAMES camera / ToF frames); what does not fit
-is dropped and counted (`status()["write_dropped"]`).
+is dropped and counted (`status()["write_dropped"]`). A frame no sink wants (not recording, no
+live client on /camera or /tof) is not queued at all.
 
-Every message is stamped with its receive time here, on the loop, on the recording's one UTC clock
-(flightd.record.mcap_log): the FIFO keeps those stamps in order, on every channel and across them.
-A ticker asks the writer thread every FLUSH_TICK_S whether a flush is due, so a recording that
-went quiet still reaches the disk (within FLUSH_PERIOD_S + FLUSH_TICK_S); the .tlog is stamped on
-the same clock and flushed by the same ticker.
+Every message is stamped with its receive time here, on the loop, in Unix ns on the autopilot's
+clock (`now_ns`, flightd.record.timebase.UnixTime in the daemon): the FIFO keeps those stamps in
+order, on every channel and across them. A ticker asks the writer thread every FLUSH_TICK_S
+whether a flush is due, so a recording that went quiet still reaches the disk (within
+FLUSH_PERIOD_S + FLUSH_TICK_S); the .tlog is stamped on the same clock and flushed by the same
+ticker.
 """
 
 from __future__ import annotations
@@ -23,13 +29,20 @@ import asyncio
 import contextlib
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import foxglove
+
 from flightd.bus import Bus
-from flightd.log import get_logger
+from flightd.log import get_logger, set_event_sink
+from flightd.perception.camera import KannalaBrandtCamera
+from flightd.perception.extrinsics import RigExtrinsics
+from flightd.record.live import LiveServer
 from flightd.record.mcap_log import McapRecorder, UtcClock, pack_replay_input
+from flightd.record.publish import Publisher, RecordSettings
 from flightd.record.tlog import TlogWriter
 
 log = get_logger("flightd.record")
@@ -40,6 +53,7 @@ PACK_THREADS = 2  # lossless replay copies are zstd-compressed in parallel (zsta
 PACK_ZSTD_LEVEL = 1  # as small as level 3 on camera frames (1.11 vs 1.10 MB), a little faster
 FRAME_TYPES = ("CameraFrame", "ToFFrame")
 FLUSH_TICK_S = 0.25  # how often the writer checks whether a wall-clock flush is due
+POLICIES_RATE_HZ = 10.0  # the mission's policies view on /policies (wall clock)
 
 DEFAULT_TOPICS = (
     "odometry",
@@ -76,11 +90,35 @@ class RecorderTask:
         topics: tuple[str, ...] = DEFAULT_TOPICS,
         *,
         replay_inputs: bool = False,
+        settings: RecordSettings | None = None,
+        rig: RigExtrinsics | None = None,
+        lens: KannalaBrandtCamera | None = None,
+        now_ns: Callable[[], int] | None = None,
+        unix_offset_s: Callable[[], tuple[float, str] | None] | None = None,
+        arm_angle_rad: float = 0.0,
+        tracks: Callable[[], Any] | None = None,
+        policies: Callable[[], tuple[float, dict[str, Any]] | None] | None = None,
+        live: LiveServer | None = None,
     ) -> None:
         self.bus = bus
         self.replay_inputs = replay_inputs  # also write camera / ToF losslessly for `flightd replay`
         self.dir = Path(directory)
         self.topics = topics
+        self.now_ns: Callable[[], int] = now_ns or UtcClock()
+        self.context = foxglove.Context()
+        self.publisher = Publisher(
+            self.context,
+            rig=rig,
+            lens=lens,
+            settings=settings,
+            unix_offset_s=unix_offset_s,
+            arm_angle_rad=arm_angle_rad,
+        )
+        self.tracks = tracks
+        self.policies = policies
+        self.live = live
+        if live is not None:
+            live.context = self.context
         self.mcap: McapRecorder | None = None
         self.tlog: TlogWriter | None = None
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="recorder")
@@ -91,10 +129,15 @@ class RecorderTask:
         self._pending_frames = 0
         self.write_dropped = 0
         self.write_errors = 0
+        self.live_serving = False
 
     @property
     def recording(self) -> bool:
         return self.mcap is not None
+
+    @property
+    def active(self) -> bool:
+        return self.mcap is not None or self.live_serving
 
     def start(self) -> Path:
         """Open a new recording (MCAP + tlog) named by the wall-clock time; returns the MCAP path."""
@@ -102,55 +145,135 @@ class RecorderTask:
             return self.mcap.path
         self.dir.mkdir(parents=True, exist_ok=True)
         stem = time.strftime("flight-%Y%m%d-%H%M%S")
-        clock = UtcClock()  # one base for the MCAP and the tlog, from the first message
-        self.mcap = McapRecorder(self.dir / f"{stem}.mcap", replay_inputs=self.replay_inputs, clock_ns=clock)
-        self.tlog = TlogWriter(self.dir / f"{stem}.tlog", clock_ns=clock)
+        # one base for the MCAP and the tlog, from the first message
+        self.mcap = McapRecorder(
+            self.dir / f"{stem}.mcap",
+            replay_inputs=self.replay_inputs,
+            clock_ns=self.now_ns,
+            publisher=self.publisher,
+        )
+        self.tlog = TlogWriter(self.dir / f"{stem}.tlog", clock_ns=self.now_ns)
         self.mcap.on_flush = _log_flush
+        self._follow_topics()
+        log.info("recording started", mcap=str(self.mcap.path), topics=len(self._tasks))
+        return self.mcap.path
+
+    def start_live(self) -> int:
+        """Serve the channels live (the LiveServer given); returns its port."""
+        if self.live is None:
+            raise RuntimeError("no live server configured")
+        port = self.live.start()
+        self.live_serving = True
+        self._follow_topics()
+        return port
+
+    def _follow_topics(self) -> None:
+        if self._tasks:
+            return
         for name in self.topics:
             topic = self.bus.find(name)  # only topics this build publishes
             if topic is not None:
                 self._tasks.append(
                     asyncio.create_task(self._follow(name, topic.subscribe()), name=f"rec {name}")
                 )
-        self._tasks.append(asyncio.create_task(self._ticker(self.mcap), name="rec flush"))
-        log.info("recording started", mcap=str(self.mcap.path), topics=len(self._tasks))
-        return self.mcap.path
+        self._tasks.append(asyncio.create_task(self._ticker(), name="rec flush"))
+        set_event_sink(self.log_event)
 
     def on_mavlink(self, frame: bytes) -> None:
         """Raw MAVLink frames in either direction (the link calls this)."""
         if self.tlog is not None:
             self.tlog.write(frame)
 
-    async def _follow(self, name: str, sub: Any) -> None:
-        while self.mcap is not None:
-            msg = await sub.next()
-            rec = self.mcap
-            if rec is None:
+    def log_event(self, event: dict[str, Any]) -> None:
+        """A structlog line (any thread): to /log, after what is queued."""
+        if not self.active:
+            return
+        t_ns = self.now_ns()
+        with self._lock:
+            if self._pending >= MAX_PENDING:
+                self.write_dropped += 1
                 return
-            self._submit(rec, f"/{name}", msg)
+            self._pending += 1
+        self._pool.submit(self.publisher.log_event, event, t_ns).add_done_callback(
+            lambda f: self._written(f, False)
+        )
 
-    async def _ticker(self, rec: McapRecorder) -> None:
-        while self.mcap is rec:
-            await asyncio.sleep(FLUSH_TICK_S)
-            self._pool.submit(rec.tick).add_done_callback(self._ticked)  # after what is queued
+    async def _follow(self, name: str, sub: Any) -> None:
+        while self.active:
+            msg = await sub.next()
+            if not self.active:
+                return
+            self._submit(f"/{name}", msg)
+
+    async def _ticker(self) -> None:
+        next_policies = time.monotonic()
+        while self.active:
+            await asyncio.sleep(FLUSH_TICK_S if self.policies is None else 1.0 / POLICIES_RATE_HZ)
+            rec = self.mcap
+            if rec is not None:
+                self._pool.submit(rec.tick).add_done_callback(self._ticked)  # after what is queued
             if self.tlog is not None:
                 self.tlog.flush_if_due()
+            if self.policies is not None and time.monotonic() >= next_policies:
+                next_policies = time.monotonic() + 1.0 / POLICIES_RATE_HZ
+                got = self.policies()
+                if got is not None:
+                    self._job(lambda pub, t_ns, got=got: pub.policies(got[0], got[1], t_ns))
 
-    def _submit(self, rec: McapRecorder, topic: str, msg: Any) -> None:
-        t_ns = rec.now_ns()  # receive time, before any queueing
-        frame = type(msg).__name__ in FRAME_TYPES
+    def _job(self, fn: Callable[[Publisher, int], None]) -> None:
+        t_ns = self.now_ns()
+        rec = self.mcap
+        with self._lock:
+            if self._pending >= MAX_PENDING:
+                self.write_dropped += 1
+                return
+            self._pending += 1
+
+        def run() -> None:
+            fn(self.publisher, t_ns)
+            if rec is not None:
+                rec.wrote(t_ns)
+
+        self._pool.submit(run).add_done_callback(lambda f: self._written(f, False))
+
+    def _wanted(self, kind: str) -> bool:
+        """Whether a frame has a sink: the file, or a live client on its channel."""
+        if self.mcap is not None:
+            return True
+        ch = self.publisher.ch_image if kind == "CameraFrame" else self.publisher.ch_tof
+        return bool(ch.has_sinks())
+
+    def _submit(self, topic: str, msg: Any) -> None:
+        t_ns = self.now_ns()  # receive time, before any queueing
+        kind = type(msg).__name__
+        frame = kind in FRAME_TYPES
+        if frame and not self._wanted(kind):
+            return
+        rec = self.mcap
+        extra = None
+        if kind == "Detections" and self.tracks is not None:
+            extra = self.tracks()  # the tracker's state now, read on its own loop
         with self._lock:
             if self._pending >= MAX_PENDING or (frame and self._pending_frames >= MAX_PENDING_FRAMES):
                 self.write_dropped += 1
                 return
             self._pending += 1
             self._pending_frames += frame
-        if frame and rec.replay_inputs:
+        pub = self.publisher
+
+        def write(packed: bytes | None) -> None:
+            if rec is not None and rec.closed:
+                return
+            pub.publish(topic, msg, packed, t_ns, extra)
+            if rec is not None:
+                rec.wrote(t_ns)
+
+        if frame and rec is not None and rec.replay_inputs:
             packing = self._pack_pool.submit(pack_replay_input, msg, PACK_ZSTD_LEVEL)
             # The writer takes jobs in order and waits for this one's packing only when it is due.
-            fut = self._pool.submit(lambda: rec.record(topic, msg, packing.result(), t_ns))
+            fut = self._pool.submit(lambda: write(packing.result()))
         else:
-            fut = self._pool.submit(rec.record, topic, msg, None, t_ns)  # one thread: FIFO, order kept
+            fut = self._pool.submit(write, None)  # one thread: FIFO, order kept
         fut.add_done_callback(lambda f: self._written(f, frame))
 
     def _written(self, fut: Future[None], frame: bool) -> None:
@@ -165,20 +288,39 @@ class RecorderTask:
             if self.write_errors in (1, 10, 100, 1000):
                 log.error("recording write failed", error=str(fut.exception()), count=self.write_errors)
 
-    async def stop(self) -> None:
+    async def _stop_readers(self) -> None:
+        set_event_sink(None)
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
             with contextlib.suppress(asyncio.CancelledError):
                 await t
         self._tasks.clear()
+
+    async def stop(self) -> None:
+        """Stop recording (the live view, if serving, goes on)."""
         rec, self.mcap = self.mcap, None
+        if not self.active:
+            await self._stop_readers()
         if rec is not None:
-            await asyncio.get_running_loop().run_in_executor(self._pool, rec.close)
+
+            def close() -> None:
+                self.publisher.replay_inputs = False
+                rec.close()
+
+            await asyncio.get_running_loop().run_in_executor(self._pool, close)
             log.info("recording stopped", mcap=str(rec.path), messages=rec.messages)
         if self.tlog is not None:
             self.tlog.close()
             self.tlog = None
+
+    async def close(self) -> None:
+        """Stop recording and the live view."""
+        self.live_serving = False
+        await self.stop()
+        await self._stop_readers()
+        if self.live is not None:
+            await asyncio.get_running_loop().run_in_executor(None, self.live.stop)
 
     def status(self) -> dict[str, Any]:
         return {
@@ -189,4 +331,5 @@ class RecorderTask:
             "pending": self._pending,
             "write_dropped": self.write_dropped,
             "write_errors": self.write_errors,
+            "live": {"serving": self.live_serving, "port": self.live.port if self.live else 0},
         }

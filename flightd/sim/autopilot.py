@@ -57,6 +57,7 @@ from __future__ import annotations
 import collections
 import math
 import struct
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
@@ -295,6 +296,9 @@ class Autopilot:
         self.system_id = system_id
         self.component_id = component_id
         self.seed = scenario.seed if seed is None else seed
+        # SYSTEM_TIME's Unix time: the host's at boot, then sim time (runs with --speed, as PX4
+        # SITL's lockstep clock does); only the companion's recorder reads it
+        self.unix_boot_us = int(time.time() * 1e6)
         self.vehicle = Vehicle(scenario.vehicle, scenario.wind, scenario.odometry, self.seed, contact_force)
         self.servo = ServoActuator(scenario.servo)
         self.vision: VisionFusion | None = None  # GPS-denied: position from the companion's vision
@@ -376,6 +380,7 @@ class Autopilot:
         }
         self._builders: dict[int, Callable[[], MAVLinkMessage | None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._msg_heartbeat,
+            mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: self._msg_system_time,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._msg_sys_status,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._msg_extended_sys_state,
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._msg_home_position,
@@ -1238,6 +1243,9 @@ class Autopilot:
         lat = home.lat_deg + math.degrees(p_ned_m[0] / R_EARTH_M)
         lon = home.lon_deg + math.degrees(p_ned_m[1] / (R_EARTH_M * math.cos(math.radians(home.lat_deg))))
         return _i32(lat * 1e7), _i32(lon * 1e7)
+
+    def _msg_system_time(self) -> MAVLinkMessage:
+        return mavlink.MAVLink_system_time_message(self.unix_boot_us + self.t_us, self.t_us // 1000)
 
     def _msg_heartbeat(self) -> MAVLinkMessage:
         F = mavlink

@@ -21,6 +21,7 @@ from flightd.harness import REPO_ROOT
 from flightd.msgs import CameraFrame, ControlMode, ControlState, Odometry, ToFFrame
 from flightd.record.mcap_log import McapRecorder, read_messages
 from flightd.record.task import RecorderTask
+from tests.unit.record.decode import decode_all
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -135,24 +136,27 @@ def test_after_every_flush_the_file_on_disk_is_a_complete_mcap(tmp_path):
         snapshot.write_bytes(path.read_bytes())  # what a kill -9 right now would leave
         # every message written before the flush is in the snapshot, for both standard readers
         assert len(_read(snapshot, "seeking")) == len(_read(snapshot, "non-seeking")) == rec.messages
-    assert rec.messages == 4 * (120 + 3)
     rec.close()
-    assert len(_read(path, "seeking")) == rec.messages
+    got = _read(path, "seeking")
+    assert len(got) == rec.messages
+    topics = [t for t, _ns in got]
+    assert topics.count("/odometry/raw") == topics.count("/odometry") == 240 and topics.count("/camera") == 12
 
 
 def test_a_quiet_recorder_still_flushes_within_the_period(tmp_path):
     clock = FakeClock()
     rec = McapRecorder(tmp_path / "q.mcap", clock_ns=clock)
-    for i in range(3):  # then nothing more arrives
+    _record_one(rec, 0)
+    first = len(_read(rec.path, "seeking"))  # the first message (and what it made) is flushed at once
+    for i in range(1, 3):  # then nothing more arrives
         _record_one(rec, i)
-    assert rec.messages == 7
-    assert len(_read(rec.path, "seeking")) == 1  # the first message is flushed at once
+    assert 0 < first < rec.messages
     clock.advance(0.5)
     rec.tick()
-    assert len(_read(rec.path, "seeking")) == 1  # not yet due
+    assert len(_read(rec.path, "seeking")) == first  # not yet due
     clock.advance(0.6)
     rec.tick()
-    assert len(_read(rec.path, "seeking")) == 7  # due: 1.1 s after the last flush
+    assert len(_read(rec.path, "seeking")) == rec.messages  # due: 1.1 s after the last flush
     rec.close()
 
 
@@ -222,14 +226,15 @@ def test_a_file_cut_mid_chunk_loses_that_chunk_only(tmp_path, capsys):
     # The standard reader: only file order, without sorting, yields what is complete, then raises
     got = []
     with open(cut, "rb") as f, pytest.raises(EndOfFile):
-        for _s, _c, m in NonSeekingReader(f).iter_messages(log_time_order=False):
-            got.append(m.log_time)
-    assert len(got) == len(before_last) > 0
+        for _s, c, m in NonSeekingReader(f).iter_messages(log_time_order=False):
+            got.append((c.topic, m.log_time))
+    raw = [(t, ns) for t, ns in got if t == "/odometry/raw"]  # a JSON channel, as read_messages sees it
+    assert raw == [(t, ns) for t, ns, _m in before_last if t == "/odometry/raw"] and raw
     assert flightd_main(["record", "repair", str(cut), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["messages"] == len(before_last) and report["bytes_dropped"] == 100
+    assert report["messages"] == len(got) and report["bytes_dropped"] == 100
     assert not report["complete"]
-    assert len(_read(Path(report["out"]), "seeking")) == len(before_last)
+    assert len(_read(Path(report["out"]), "seeking")) == len(got)
 
 
 def test_repair_of_a_complete_file_drops_nothing(tmp_path, capsys):
@@ -248,7 +253,7 @@ def test_repair_of_a_complete_file_drops_nothing(tmp_path, capsys):
         assert flightd_main(["record", "repair", str(src), "--json"]) == 0
         report = json.loads(capsys.readouterr().out)
         assert report["complete"] and report["bytes_dropped"] == 0
-        assert report["messages"] == len(read_messages(src))
+        assert report["messages"] == len(_read(src, "seeking"))
         assert Path(report["out"]) == src.with_name(f"{src.stem}.repaired.mcap")
     assert read_messages(tmp_path / "f.repaired.mcap") == read_messages(rec.path)
     # the input is never overwritten
@@ -287,10 +292,11 @@ def test_tof_frames_and_odometry_are_stamped_on_one_utc_base(tmp_path):
     clock.advance(0.01)
     rec.record("/odometry", Odometry(3.0, (0.0,) * 3, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0), (0.0,) * 3))
     rec.close()
-    msgs = read_messages(rec.path)
+    msgs = decode_all(rec.path)
     times = [t for _topic, t, _m in msgs]
     assert times == sorted(times) and times[0] == 1_766_000_000 * 10**9
-    # the daemon clock's own stamp stays in the payload
+    # the daemon clock's own stamp stays in the JSON payload; with no Unix offset known, the
+    # Foxglove stamps carry the log time
     by_topic = {topic: m for topic, _t, m in msgs}
-    assert by_topic["/tof"]["t_s"] == 1410.0 and by_topic["/odometry/raw"]["t_s"] == 3.0
-    assert by_topic["/tof"]["timestamp"] == {"sec": 1_766_000_000, "nsec": 0}
+    assert by_topic["/odometry/raw"]["t_s"] == 3.0
+    assert by_topic["/tof"]["timestamp"] == "2025-12-17T19:33:20Z"  # 1_766_000_000 s

@@ -20,6 +20,7 @@ from flightd.msgs import CameraFrame, ControlMode, ControlState, Odometry, ToFFr
 from flightd.record.mcap_log import McapRecorder, read_messages
 from flightd.record.task import RecorderTask
 from flightd.record.tlog import TlogWriter
+from tests.unit.record.decode import decode_all
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -88,7 +89,7 @@ def test_foxglove_schemas_and_every_message_kind(tmp_path):
         "foxglove.PoseInFrame",
         "flightd.ControlState",
     } <= schemas
-    msgs = {t: m for t, _ns, m in read_messages(path)}
+    msgs = {t: m for t, _ns, m in decode_all(path)}
     assert msgs["/camera"]["format"] == "jpeg" and msgs["/odometry"]["pose"]["position"]["y"] == 2.0
     assert msgs["/control_state"]["mode"] == "hold" and msgs["/control_state"]["hold_p_ned_m"][1] is None
 

@@ -19,6 +19,7 @@ from flightd.record.mcap_log import McapRecorder, read_messages
 from flightd.record.task import RecorderTask
 from flightd.replay import Replay, replay_file
 from flightd.sensors.sources import ReplaySource
+from tests.unit.record.decode import decode_all
 
 from . import replay_scene as scene
 
@@ -49,8 +50,8 @@ def test_replay_inputs_are_stored_losslessly_with_their_timestamps(tmp_path):
     assert np.array_equal(cam.image, img) and cam.image.dtype == np.uint8
     assert np.array_equal(tof.points_m, pts, equal_nan=True) and tof.points_m.dtype == np.float32
     # and the Foxglove-viewable channels are still written beside them
-    topics = {t for t, _, _ in read_messages(path)}
-    assert {"/camera", "/tof"} <= topics
+    topics = {t for t, _, _ in decode_all(path)}
+    assert {"/camera", "/tof", "/replay/camera", "/replay/tof"} <= topics
 
 
 def test_without_replay_inputs_only_the_viewable_channels_are_written(tmp_path):
@@ -207,10 +208,11 @@ def test_outputs_to_mcap_hold_every_output_message(flight, tmp_path):
     assert topics.count("/target_estimate") == summary.estimates == 600
     # each output is logged at the recording's log time of the input that produced it
     recorded = {
-        t: [ns for topic, ns, _ in read_messages(flight) if topic == t] for t in ("/odometry/raw", "/camera")
+        t: [ns for topic, ns, _ in decode_all(flight) if topic == t]
+        for t in ("/odometry/raw", "/replay/camera")
     }
     assert [ns for t, ns, _ in outputs if t == "/target_estimate"] == recorded["/odometry/raw"]
-    assert [ns for t, ns, _ in outputs if t == "/detections"] == recorded["/camera"]
+    assert [ns for t, ns, _ in outputs if t == "/detections"] == recorded["/replay/camera"]
 
 
 def test_the_text_summary_names_frames_detections_estimates_and_digest(flight, capsys, tmp_path):
