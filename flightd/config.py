@@ -215,7 +215,7 @@ class RecordSection:
     jpeg_quality: int = param(75, "", 10, 100, "JPEG quality of the recorded and live images")
     tof_rate_hz: float = param(5.0, "Hz", 0.1, 240.0, "ToF point clouds written at most this often")
     tof_stride: int = param(
-        4, "px", 1, 64, "ToF cloud downsampling: every n-th pixel of every n-th row (1: every point)"
+        8, "px", 1, 64, "ToF cloud downsampling: every n-th pixel of every n-th row (1: every point)"
     )
     tf_rate_hz: float = param(50.0, "Hz", 1.0, 1000.0, "transform tree (/tf) at most this often")
     scene_rate_hz: float = param(

@@ -107,7 +107,7 @@ class RecordSettings:
     image_scale: float = 0.5
     jpeg_quality: int = 75
     tof_rate_hz: float = 5.0
-    tof_stride: int = 4
+    tof_stride: int = 8
     tf_rate_hz: float = 50.0
     scene_rate_hz: float = 10.0
 

@@ -93,7 +93,7 @@ class RecorderTask:
         settings: RecordSettings | None = None,
         rig: RigExtrinsics | None = None,
         lens: KannalaBrandtCamera | None = None,
-        now_ns: Callable[[], int] | None = None,
+        now_ns: Callable[[], int | None] | None = None,
         unix_offset_s: Callable[[], tuple[float, str] | None] | None = None,
         arm_angle_rad: float = 0.0,
         tracks: Callable[[], Any] | None = None,
@@ -104,7 +104,9 @@ class RecorderTask:
         self.replay_inputs = replay_inputs  # also write camera / ToF losslessly for `flightd replay`
         self.dir = Path(directory)
         self.topics = topics
-        self.now_ns: Callable[[], int] = now_ns or UtcClock()
+        # Log times (Unix ns); None while the time base is not chosen yet (flightd.record.timebase)
+        self.now_ns: Callable[[], int | None] = now_ns or UtcClock()
+        self._utc = UtcClock()
         self.context = foxglove.Context()
         self.publisher = Publisher(
             self.context,
@@ -129,6 +131,7 @@ class RecorderTask:
         self._pending_frames = 0
         self.write_dropped = 0
         self.write_errors = 0
+        self.before_time_base = 0  # messages left out before the Unix time base was chosen
         self.live_serving = False
 
     @property
@@ -149,10 +152,10 @@ class RecorderTask:
         self.mcap = McapRecorder(
             self.dir / f"{stem}.mcap",
             replay_inputs=self.replay_inputs,
-            clock_ns=self.now_ns,
+            clock_ns=self._utc,  # times the wall-clock flushes; every message's log time is given
             publisher=self.publisher,
         )
-        self.tlog = TlogWriter(self.dir / f"{stem}.tlog", clock_ns=self.now_ns)
+        self.tlog = TlogWriter(self.dir / f"{stem}.tlog", clock_ns=self._log_time_or_utc)
         self.mcap.on_flush = _log_flush
         self._follow_topics()
         log.info("recording started", mcap=str(self.mcap.path), topics=len(self._tasks))
@@ -179,6 +182,16 @@ class RecorderTask:
         self._tasks.append(asyncio.create_task(self._ticker(), name="rec flush"))
         set_event_sink(self.log_event)
 
+    def _log_time_or_utc(self) -> int:
+        t = self.now_ns()
+        return self._utc() if t is None else t
+
+    def _stamp(self) -> int | None:
+        t = self.now_ns()
+        if t is None:
+            self.before_time_base += 1
+        return t
+
     def on_mavlink(self, frame: bytes) -> None:
         """Raw MAVLink frames in either direction (the link calls this)."""
         if self.tlog is not None:
@@ -188,7 +201,9 @@ class RecorderTask:
         """A structlog line (any thread): to /log, after what is queued."""
         if not self.active:
             return
-        t_ns = self.now_ns()
+        t_ns = self._stamp()
+        if t_ns is None:
+            return
         with self._lock:
             if self._pending >= MAX_PENDING:
                 self.write_dropped += 1
@@ -221,7 +236,9 @@ class RecorderTask:
                     self._job(lambda pub, t_ns, got=got: pub.policies(got[0], got[1], t_ns))
 
     def _job(self, fn: Callable[[Publisher, int], None]) -> None:
-        t_ns = self.now_ns()
+        t_ns = self._stamp()
+        if t_ns is None:
+            return
         rec = self.mcap
         with self._lock:
             if self._pending >= MAX_PENDING:
@@ -244,7 +261,9 @@ class RecorderTask:
         return bool(ch.has_sinks())
 
     def _submit(self, topic: str, msg: Any) -> None:
-        t_ns = self.now_ns()  # receive time, before any queueing
+        t_ns = self._stamp()  # receive time, before any queueing
+        if t_ns is None:
+            return
         kind = type(msg).__name__
         frame = kind in FRAME_TYPES
         if frame and not self._wanted(kind):
@@ -331,5 +350,6 @@ class RecorderTask:
             "pending": self._pending,
             "write_dropped": self.write_dropped,
             "write_errors": self.write_errors,
+            "before_time_base": self.before_time_base,
             "live": {"serving": self.live_serving, "port": self.live.port if self.live else 0},
         }
