@@ -177,7 +177,7 @@ class Publisher:
         self._arm_angle_rad = arm_angle_rad
         self._wall: Any = None
         self._target: Any = None
-        self._imaged: deque[tuple[int, float]] = deque(maxlen=32)  # (frame_id, t_s) of images sent
+        self._imaged: deque[tuple[int, int]] = deque(maxlen=32)  # (frame_id, stamp ns) of images sent
         ctx = context
         self.ch_tf = FrameTransformsChannel("/tf", context=ctx)
         self.ch_pose = PoseInFrameChannel("/odometry", context=ctx)
@@ -294,7 +294,7 @@ class Publisher:
             return
         self._log(self.ch_image, img, t_ns)
         self._log(self.ch_calib, self.rectifier.calibration(stamp), t_ns)
-        self._imaged.append((int(msg.frame_id), t_s))
+        self._imaged.append((int(msg.frame_id), stamp))
         if msg.arm_angle_rad is not None and _finite(msg.arm_angle_rad):
             self._arm_angle_rad = float(msg.arm_angle_rad)
 
@@ -311,10 +311,8 @@ class Publisher:
                 kind = "target" if tr.selected else "track"
                 label = f"{'target ' if tr.selected else ''}#{tr.track_id} {tr.distance_m:.2f} m"
                 items.append(fm.ImagePoint(label, kind, p_cam_m=tuple(tr.p_cam_m)))
-        stamp = self.stamp_ns(frame[1], t_ns)
-        self._log(
-            self.ch_annot, fm.image_annotations(stamp, self.rectifier, items, self.rig.p_tip_cam()), t_ns
-        )
+        annotations = fm.image_annotations(frame[1], self.rectifier, items, self.rig.p_tip_cam())
+        self._log(self.ch_annot, annotations, t_ns)
 
     def _scene(self, t_s: float, t_ns: int) -> None:
         if not (self.ch_scene.has_sinks() and self._scene_every.due(t_s)):
