@@ -40,7 +40,9 @@ async def live_client(port: int, stop: asyncio.Event, counts: dict[str, int]) ->
     """Subscribe to every advertised channel and read until told to stop (a Foxglove client)."""
     import websockets
 
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1"]) as ws:
+    async with websockets.connect(
+        f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]
+    ) as ws:
         sub_id = 0
         topics: dict[int, str] = {}
         while not stop.is_set():

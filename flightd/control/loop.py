@@ -11,7 +11,11 @@ time, so the loop never waits on the radio.
 from __future__ import annotations
 
 import asyncio
+import collections
+import collections.abc
 import math
+import statistics
+import time
 from dataclasses import replace
 from typing import Any, Protocol
 
@@ -45,6 +49,7 @@ STAMP_TRUST_S = 2.0  # odometry stamped further than this from the link clock is
 SHUTDOWN_HOLD_S = 0.3  # hold setpoints streamed before the autopilot is asked to hold
 SHUTDOWN_COMMAND_TIMEOUT_S = 2.0  # the hold-mode request on shutdown, all attempts
 SHUTDOWN_COMMAND_RETRIES = 2
+STEP_GAP_WINDOW = 4096  # control steps whose wall-clock gaps status() reports (~20 s at 200 Hz)
 
 
 class AutopilotLink(Protocol):
@@ -106,6 +111,9 @@ class ControlTask:
         self._servo_task: asyncio.Task[bool] | None = None
         self.steps = 0
         self.sent = 0
+        # Wall-clock gaps between steps (the last STEP_GAP_WINDOW): what a busy process costs the loop
+        self.step_gaps_s: collections.deque[float] = collections.deque(maxlen=STEP_GAP_WINDOW)
+        self._last_step_mono = math.nan
         self._rate_window: tuple[float, int] = (math.nan, 0)
         self.loop_rate_hz = 0.0
         self._last_step_index = -1
@@ -169,6 +177,10 @@ class ControlTask:
         if res.mission is not None:
             self._publish_mission(t_s, res.mission)
         self.steps += 1
+        mono = time.monotonic()
+        if math.isfinite(self._last_step_mono):
+            self.step_gaps_s.append(mono - self._last_step_mono)
+        self._last_step_mono = mono
         if res.changed:
             log.info(
                 "control state",
@@ -380,7 +392,19 @@ class ControlTask:
             "odometry_resets": self.core.gate.resets,
             "speed_governed": self.core.governed,
             "frames_traced": self.latency.traces,
+            **step_gap_summary(self.step_gaps_s),
         }
+
+
+def step_gap_summary(gaps: collections.abc.Collection[float]) -> dict[str, Any]:
+    """Median and largest wall-clock gap between control steps (ms), over the gaps given."""
+    if not gaps:
+        return {"step_gaps": 0, "step_gap_median_ms": None, "step_gap_max_ms": None}
+    return {
+        "step_gaps": len(gaps),
+        "step_gap_median_ms": round(statistics.median(gaps) * 1e3, 2),
+        "step_gap_max_ms": round(max(gaps) * 1e3, 1),
+    }
 
 
 def _round(x: float) -> float | None:
