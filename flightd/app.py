@@ -221,8 +221,9 @@ class App:
             try:
                 self.recorder.start_live()
             except (OSError, RuntimeError) as e:  # the SDK raises RuntimeError for a bind failure
+                # A viewer must not keep the vehicle on the ground: warn and fly without it.
                 live = self.profile.live
-                raise ConfigError(f"live.port {live.host}:{live.port}: {e}") from None
+                log.warning("live view not served", host=live.host, port=live.port, error=str(e))
         self.notifier.ready(f"waiting for autopilot on {self.profile.autopilot.url}")
         try:
             async with asyncio.TaskGroup() as tg:

@@ -26,3 +26,5 @@ control:
     - {action: move, offset_ned_m: [-1.0, -1.0, 0.0], speed_mps: 0.4}
     - {action: hold, duration_s: 2}
     - {action: land}
+live:                             # Foxglove: Open connection, ws://127.0.0.1:8765 (flightd/record/live.py)
+  enabled: true

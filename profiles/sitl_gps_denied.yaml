@@ -39,3 +39,5 @@ vision_odometry:
   # The simulator's IMU (profiles/scenarios/default.yaml odometry.*_std at 200 Hz) with a 2x margin
   gyro_noise_radps_sqrthz: 2.5e-4
   accel_noise_mps2_sqrthz: 7.0e-3
+live:                             # Foxglove: Open connection, ws://127.0.0.1:8765 (flightd/record/live.py)
+  enabled: true

@@ -58,3 +58,5 @@ mission:
   distance_tolerance_m: 0.02
   max_retries: 3                     # a lost target backs off to the standoff and tries again, 3 times
   after_retries: land                # then land (hold: hover at the standoff for the operator)
+live:                             # Foxglove: Open connection, ws://127.0.0.1:8765 (flightd/record/live.py)
+  enabled: true

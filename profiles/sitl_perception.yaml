@@ -27,3 +27,5 @@ control:
     - {action: takeoff, altitude_m: 1.5, speed_mps: 0.6}
     - {action: hold, duration_s: 20}
     - {action: land}
+live:                             # Foxglove: Open connection, ws://127.0.0.1:8765 (flightd/record/live.py)
+  enabled: true

@@ -28,6 +28,7 @@ sink listens on /camera (nothing is encoded for a live server nobody watches).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections import deque
@@ -210,6 +211,33 @@ class Publisher:
         ch.log(json.dumps(payload, allow_nan=False).encode(), log_time=t_ns)
         self.logged += 1
 
+    def declare(self, topic: str, cls: type) -> None:
+        """Create (advertise) the JSON channel a bus topic of message type `cls` is written on,
+        before its first message: a live client can subscribe to it at once."""
+        if cls.__name__ in ("CameraFrame", "ToFFrame") or not dataclasses.is_dataclass(cls):
+            return
+        name = f"{topic}/raw" if cls.__name__ == "Odometry" else topic
+        self._json_channel(name, f"flightd.{cls.__name__}", json_schema(cls))
+
+    def _json_wanted(self, topic: str) -> bool:
+        """A JSON channel's first message creates (advertises) it; later ones are encoded only
+        for a sink that listens (the file, a live client subscribed to it)."""
+        ch = self._json.get(topic)
+        return ch is None or bool(ch.has_sinks())
+
+    def any_sink(self) -> bool:
+        """Whether any channel has a sink (the file, or a live client subscribed to something)."""
+        fixed = (
+            self.ch_tf,
+            self.ch_pose,
+            self.ch_image,
+            self.ch_tof,
+            self.ch_scene,
+            self.ch_log,
+            self.ch_annot,
+        )
+        return any(ch.has_sinks() for ch in (*fixed, *self._json.values()))
+
     def _log(self, ch: Any, msg: Any, t_ns: int) -> None:
         ch.log(msg, log_time=t_ns)
         self.logged += 1
@@ -234,7 +262,12 @@ class Publisher:
 
     def _clock(self, t_s: float, t_ns: int) -> None:
         off = self.unix_offset_s()
-        if off is None or not _finite(t_s) or not self._clock_every.due(t_s):
+        if (
+            off is None
+            or not _finite(t_s)
+            or not self._clock_every.due(t_s)
+            or not self._json_wanted("/clock")
+        ):
             return
         payload = {"t_s": t_s, "t_unix_s": t_s + off[0], "unix_offset_s": off[0], "source": off[1]}
         self._log_json("/clock", "flightd.Clock", CLOCK_SCHEMA, payload, t_ns)
@@ -259,8 +292,9 @@ class Publisher:
         if kind == "Odometry":
             self._clock(t_s, t_ns)
             stamp = self.stamp_ns(t_s, t_ns)
-            self._log(self.ch_pose, fm.pose_in_frame(stamp, msg.p_ned_m, msg.q_wxyz), t_ns)
-            if self._tf_every.due(t_s):
+            if self.ch_pose.has_sinks():
+                self._log(self.ch_pose, fm.pose_in_frame(stamp, msg.p_ned_m, msg.q_wxyz), t_ns)
+            if self._tf_every.due(t_s) and self.ch_tf.has_sinks():
                 tf = fm.transforms(stamp, self.rig, self._arm_angle_rad, msg.p_ned_m, msg.q_wxyz)
                 self._log(self.ch_tf, tf, t_ns)
             self._bus_json(f"{topic}/raw", msg, t_ns)
@@ -278,6 +312,8 @@ class Publisher:
         self._bus_json(topic, msg, t_ns)
 
     def _bus_json(self, topic: str, msg: Any, t_ns: int) -> None:
+        if not self._json_wanted(topic):
+            return
         cls = type(msg)
         self._log_json(topic, f"flightd.{cls.__name__}", json_schema(cls), to_jsonable(msg), t_ns)
 
@@ -325,6 +361,8 @@ class Publisher:
 
     def policies(self, t_s: float, view: dict[str, Any], t_ns: int) -> None:
         """The mission controller's policies view (`MissionController.policies_view()`)."""
+        if not self._json_wanted("/policies"):
+            return
         self._log_json(
             "/policies", "flightd.Policies", POLICIES_SCHEMA, {"t_s": t_s, **to_jsonable(view)}, t_ns
         )

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -54,6 +55,7 @@ PACK_ZSTD_LEVEL = 1  # as small as level 3 on camera frames (1.11 vs 1.10 MB), a
 FRAME_TYPES = ("CameraFrame", "ToFFrame")
 FLUSH_TICK_S = 0.25  # how often the writer checks whether a wall-clock flush is due
 POLICIES_RATE_HZ = 10.0  # the mission's policies view on /policies (wall clock)
+LIVE_POLL_S = 0.1  # how often the readers ask whether a live client listens at all
 
 DEFAULT_TOPICS = (
     "odometry",
@@ -133,6 +135,8 @@ class RecorderTask:
         self.write_errors = 0
         self.before_time_base = 0  # messages left out before the Unix time base was chosen
         self.live_serving = False
+        self._live_checked_s = -math.inf
+        self._live_any = False
 
     @property
     def recording(self) -> bool:
@@ -176,6 +180,7 @@ class RecorderTask:
         for name in self.topics:
             topic = self.bus.find(name)  # only topics this build publishes
             if topic is not None:
+                self._pool.submit(self.publisher.declare, f"/{name}", topic.msg_type)
                 self._tasks.append(
                     asyncio.create_task(self._follow(name, topic.subscribe()), name=f"rec {name}")
                 )
@@ -253,6 +258,15 @@ class RecorderTask:
 
         self._pool.submit(run).add_done_callback(lambda f: self._written(f, False))
 
+    def _live_listened(self) -> bool:
+        """Whether a live client is subscribed to any channel (asked of the SDK at most every
+        LIVE_POLL_S: it is per channel)."""
+        now = time.monotonic()
+        if now >= self._live_checked_s + LIVE_POLL_S:
+            self._live_checked_s = now
+            self._live_any = self.publisher.any_sink()
+        return self._live_any
+
     def _wanted(self, kind: str) -> bool:
         """Whether a frame has a sink: the file, or a live client on its channel."""
         if self.mcap is not None:
@@ -268,6 +282,8 @@ class RecorderTask:
         frame = kind in FRAME_TYPES
         if frame and not self._wanted(kind):
             return
+        if self.mcap is None and not self._live_listened():
+            return  # serving live, nobody subscribed: nothing to encode
         rec = self.mcap
         extra = None
         if kind == "Detections" and self.tracks is not None:
