@@ -1,7 +1,7 @@
 """Flight recordings of `flightd sim` + `flightd run`: a short SITL flight with perception and
 lossless replay inputs replays bit for bit (every frame the live detector processed gets the same
-hits again, and the CLI's rerun agrees with the in-process one); a recording is on one UTC time base
-from its first message; and a daemon killed with kill -9 while recording leaves a file the standard
+hits again, and the CLI's rerun agrees with the in-process one); a recording is on the autopilot's
+Unix time (its SYSTEM_TIME) from its first message; and a daemon killed with kill -9 while recording leaves a file the standard
 `mcap` reader opens, which `flightd record repair` indexes."""
 
 from __future__ import annotations
@@ -125,7 +125,7 @@ async def _flying_daemon(tmp_path, speed: float, *overrides: str):
     return sim, daemon
 
 
-async def test_a_recording_is_on_one_utc_time_base_from_its_first_message(tmp_path):
+async def test_a_recording_is_on_the_autopilots_unix_time_from_its_first_message(tmp_path):
     # Given a sim at twice real time, whose clock is not the wall clock and is synced only later
     t_before_ns = time.time_ns()
     sim, daemon = await _flying_daemon(tmp_path, 2.0)
@@ -136,25 +136,31 @@ async def test_a_recording_is_on_one_utc_time_base_from_its_first_message(tmp_pa
     finally:
         await daemon.stop()
         await sim.stop()
-    t_after_ns = time.time_ns()
     started, stopped = daemon.find("recording started")[0], daemon.find("recording stopped")[0]
     (path,) = tmp_path.glob("flight-*.mcap")
     stats, by_channel = _stats_and_file_order(path)
-    assert {"/odometry/raw", "/control_state", "/setpoint", "/link_status"} <= set(by_channel)
-    # Then the file's span is real UTC, inside the test's own wall-clock span
-    assert t_before_ns <= stats.message_start_time <= stats.message_end_time <= t_after_ns
+    assert {"/odometry/raw", "/control_state", "/setpoint", "/link_status", "/clock"} <= set(by_channel)
+    # Then the file starts at a real date, the sim's boot (its SYSTEM_TIME) or later
+    assert t_before_ns - 5e9 <= stats.message_start_time <= stats.message_end_time
     # every channel's log times are monotone and inside the file's span, from the first message
     for topic, ts in by_channel.items():
         assert ts == sorted(ts), topic
         assert stats.message_start_time <= ts[0] and ts[-1] <= stats.message_end_time, topic
-    # and the summary's duration is the wall-clock duration of the recording, not the sim's
     duration_s = (stats.message_end_time - stats.message_start_time) / 1e9
     wall_s = (_event_ns(stopped) - _event_ns(started)) / 1e9
-    assert abs(duration_s - wall_s) < 3.0, (duration_s, wall_s)
-    # while the daemon clock's own stamps stay in the payload (autopilot time: 2x as fast)
-    odo = [m for topic, _ns, m in read_messages(path) if topic == "/odometry/raw"]
-    t_s = [m["t_s"] for m in odo]
-    assert t_s == sorted(t_s) and t_s[-1] - t_s[0] > 0.5 * duration_s
+    # every log time is the autopilot's boot time of its receipt plus one offset, from SYSTEM_TIME
+    msgs = read_messages(path)
+    (offset,) = {m["unix_offset_s"] for topic, _ns, m in msgs if topic == "/clock"}
+    assert {m["source"] for topic, _ns, m in msgs if topic == "/clock"} == {"system_time"}
+    odo = [(ns, m["t_s"]) for topic, ns, m in msgs if topic == "/odometry/raw"]
+    assert all(abs(ns / 1e9 - offset - t_s) < 1.0 for ns, t_s in odo)
+    # so the span runs on the autopilot's clock (a sim at 2x, or slowed by a busy machine), not the wall's
+    t_s = [t for _ns, t in odo]
+    assert t_s == sorted(t_s) and abs((t_s[-1] - t_s[0]) - duration_s) < 2.0, (t_s[-1] - t_s[0], duration_s)
+    rate = sim.find("sim stopped")[0].get("real_time_factor")
+    print(
+        f"recording: {duration_s:.1f} s of autopilot time in {wall_s:.1f} s of wall time (sim factor {rate})"
+    )
 
 
 async def test_a_daemon_killed_while_recording_leaves_a_file_the_standard_reader_opens(tmp_path):
