@@ -71,6 +71,8 @@ DEFAULT_TOPICS = (
     "servo_state",
     "target_estimate",
     "frame_latency",  # each camera frame's stamps from capture to setpoint (flightd record latency)
+    "mission_status",
+    "contact",
 )
 
 
