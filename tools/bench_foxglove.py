@@ -6,12 +6,14 @@ Flies the peg-insertion mission (`flightd sim --scenario profiles/scenarios/peg_
 `record.autostart` for `--seconds` of wall time and reports the recording's size per minute of
 flight (file bytes over the span of its log times) and per channel. With `--live` the daemon also
 serves the live view and a WebSocket client subscribes to every channel and pulls the images the
-whole time. It reports the control loop's period from the recording's /control_state stamps
-(the loop publishes `loop_rate_hz`) and the step gaps of /setpoint (every control step sends one).
-No assertions: this reports.
+whole time. It reports the control loop's wall-clock step gaps as the daemon measured them
+(median and max over its last 4096 steps, from its "stopped" line) and the loop rate the loop
+publishes. `--compare` flies twice, without and with the client, for side-by-side figures. The
+machine's load average is reported beside them. No assertions: this reports.
 
     .venv/bin/python tools/bench_foxglove.py --seconds 60 --json
     .venv/bin/python tools/bench_foxglove.py --seconds 30 --live --json   # with a client pulling images
+    .venv/bin/python tools/bench_foxglove.py --seconds 30 --compare --json
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import asyncio
 import contextlib
 import itertools
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -122,7 +125,16 @@ async def fly(seconds: float, live: bool, out: Path, overrides: list[str]) -> di
         await daemon.stop()
         await gcs.close()
         await sim.stop()
-    res = {"live_client": live}
+    control = daemon.find("stopped")[-1]["control"]
+    sim_report = sim.find("sim stopped")[0]
+    res: dict[str, Any] = {
+        "live_client": live,
+        "step_gaps": control["step_gaps"],
+        "step_gap_median_ms": control["step_gap_median_ms"],
+        "step_gap_max_ms": control["step_gap_max_ms"],
+        "sim_real_time_factor": sim_report.get("real_time_factor"),
+        "load_avg_1m": round(os.getloadavg()[0], 2),
+    }
     if live:
         res["live_received"] = dict(counts)
     return res
@@ -132,16 +144,20 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--live", action="store_true", help="serve live and pull every channel with a client")
+    ap.add_argument("--compare", action="store_true", help="fly twice: without, then with the live client")
     ap.add_argument("--set", action="append", default=[], metavar="K=V", help="daemon profile override")
     ap.add_argument("--keep", help="directory to keep the recording in")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(args.keep or tmp)
-        out.mkdir(parents=True, exist_ok=True)
-        res = asyncio.run(fly(args.seconds, args.live, out, args.set))
-        (path,) = out.glob("flight-*.mcap")
-        res = {**analyse(path), **res}
+    runs = []
+    for live in (False, True) if args.compare else (args.live,):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(args.keep or tmp) / ("live" if live else "no_client")
+            out.mkdir(parents=True, exist_ok=True)
+            res = asyncio.run(fly(args.seconds, live, out, args.set))
+            (path,) = out.glob("flight-*.mcap")
+            runs.append({**analyse(path), **res})
+    res = runs[0] if len(runs) == 1 else {"without_client": runs[0], "with_client": runs[1]}
     print(json.dumps(res) if args.json else json.dumps(res, indent=2))
     return 0
 

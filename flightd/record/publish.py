@@ -33,6 +33,7 @@ import json
 import math
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -165,7 +166,10 @@ class Publisher:
         self.settings = settings or RecordSettings()
         self.rig = rig or RigExtrinsics()
         self.lens = lens or KannalaBrandtCamera.thesis()
-        self.rectifier: fm.Rectifier | None = None  # built on the first image: a 1 s table
+        # The remap table takes ~0.4 s: `prepare()` builds it beside the writer (images before it
+        # is ready are skipped, the writer never waits); standalone, the first image builds it.
+        self.rectifier: fm.Rectifier | None = None
+        self._preparing: Future[fm.Rectifier] | None = None
         self.unix_offset_s = unix_offset_s or (lambda: None)
         self.replay_inputs = False
         self.logged = 0  # messages handed to the context's sinks
@@ -191,6 +195,11 @@ class Publisher:
         self._json: dict[str, foxglove.Channel] = {}
         self._binary: dict[str, Any] = {}
         self._json_channel("/clock", "flightd.Clock", CLOCK_SCHEMA)
+
+    def prepare(self, pool: Executor) -> None:
+        """Build the camera's remap table in `pool` (another thread than the writer's)."""
+        if self.rectifier is None and self._preparing is None:
+            self._preparing = pool.submit(fm.Rectifier, self.lens, self.settings.image_scale)
 
     # --- channels ---------------------------------------------------------------------------------
 
@@ -323,7 +332,13 @@ class Publisher:
         if not (self.ch_image.has_sinks() and self._image_every.due(t_s)):
             return
         if self.rectifier is None:
-            self.rectifier = fm.Rectifier(self.lens, self.settings.image_scale)
+            if self._preparing is not None and not self._preparing.done():
+                return
+            self.rectifier = (
+                self._preparing.result()
+                if self._preparing is not None
+                else fm.Rectifier(self.lens, self.settings.image_scale)
+            )
         stamp = self.stamp_ns(t_s, t_ns)
         img = fm.compressed_image(stamp, msg.image, self.rectifier, self.settings.jpeg_quality)
         if img is None:

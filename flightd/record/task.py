@@ -179,6 +179,7 @@ class RecorderTask:
     def _follow_topics(self) -> None:
         if self._tasks:
             return
+        self.publisher.prepare(self._pack_pool)
         for name in self.topics:
             topic = self.bus.find(name)  # only topics this build publishes
             if topic is not None:
@@ -277,15 +278,15 @@ class RecorderTask:
         return bool(ch.has_sinks())
 
     def _submit(self, topic: str, msg: Any) -> None:
-        t_ns = self._stamp()  # receive time, before any queueing
-        if t_ns is None:
-            return
+        if self.mcap is None and not self._live_listened():
+            return  # serving live, nobody subscribed: nothing to encode
         kind = type(msg).__name__
         frame = kind in FRAME_TYPES
         if frame and not self._wanted(kind):
             return
-        if self.mcap is None and not self._live_listened():
-            return  # serving live, nobody subscribed: nothing to encode
+        t_ns = self._stamp()  # receive time, before any queueing
+        if t_ns is None:
+            return
         rec = self.mcap
         extra = None
         if kind == "Detections" and self.tracks is not None:
