@@ -49,6 +49,7 @@ STAMP_TRUST_S = 2.0  # odometry stamped further than this from the link clock is
 SHUTDOWN_HOLD_S = 0.3  # hold setpoints streamed before the autopilot is asked to hold
 SHUTDOWN_COMMAND_TIMEOUT_S = 2.0  # the hold-mode request on shutdown, all attempts
 SHUTDOWN_COMMAND_RETRIES = 2
+LATE_STEP_S = 0.25  # a wall-clock gap between steps this long is logged
 STEP_GAP_WINDOW = 4096  # control steps whose wall-clock gaps status() reports (~20 s at 200 Hz)
 
 
@@ -179,7 +180,10 @@ class ControlTask:
         self.steps += 1
         mono = time.monotonic()
         if math.isfinite(self._last_step_mono):
-            self.step_gaps_s.append(mono - self._last_step_mono)
+            gap_s = mono - self._last_step_mono
+            self.step_gaps_s.append(gap_s)
+            if gap_s > LATE_STEP_S:  # the loop's own thread was held (the process off the CPU, the GIL)
+                log.warning("control step late", gap_s=round(gap_s, 3), steps=self.steps)
         self._last_step_mono = mono
         if res.changed:
             log.info(

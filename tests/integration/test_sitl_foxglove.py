@@ -5,7 +5,7 @@
   and refuses the older `foxglove.websocket.v1`; the messages are the same), subscribes, and receives images, annotations and transforms; the recording of the same
   flight decodes on every channel with its own schema, and is stamped in Unix time on the
   autopilot's clock (its SYSTEM_TIME), the boot time kept in the payloads;
-- in real time, with a client pulling every channel (images included), the control loop keeps
+- in real time, with a client pulling the images, clouds, transforms and scene, the control loop keeps
   stepping: no gap over 0.5 s between steps (the median is printed; figures: tools/bench_foxglove.py).
 """
 
@@ -184,7 +184,9 @@ async def test_the_control_loop_keeps_its_period_with_a_client_pulling_images(tm
     try:
         served = await daemon.wait_event("live view serving", 60)
         await daemon.wait_event("odometry streaming", 60)
-        client = FoxgloveClient(int(served["url"].rsplit(":", 1)[1]), None)  # every channel
+        # what an image panel and a 3D panel pull (every channel: tools/bench_foxglove.py --live)
+        visual = ("/camera", "/camera/annotations", "/camera/calibration", "/tf", "/tof", "/scene")
+        client = FoxgloveClient(int(served["url"].rsplit(":", 1)[1]), visual)
         client.start()
         await client.wait_for({"/camera": 10, "/tf": 50}, 120)
         await asyncio.sleep(3.0)
