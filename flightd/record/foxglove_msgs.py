@@ -2,8 +2,10 @@
 
 Frames published (FrameTransform, parent -> child, Foxglove's convention: the child's pose in the
 parent):
-    world_ned -> body (odometry) -> arm (servo tilt) -> camera (optical) / tip
-                         body -> tof (optical)
+    world (z up) -> world_ned -> body (odometry) -> arm (servo tilt) -> camera (optical) / tip
+                                          body -> tof (optical)
+`world` is world_ned turned half a turn about north (x north, y west, z up): a 3D panel showing
+`world` has the sky up, which NED and FRD frames would put below.
 The rectified camera image keeps the camera's optical axes, so it is in frame `camera` too.
 
 Camera: flightd's lens model is Kannala-Brandt, which Foxglove cannot draw. The image is
@@ -54,7 +56,7 @@ from foxglove.messages import (
 from flightd.perception.camera import KannalaBrandtCamera, PinholeCamera
 from flightd.perception.extrinsics import RigExtrinsics, inv_T
 
-WORLD, BODY, ARM, CAMERA, TOF, TIP = "world_ned", "body", "arm", "camera", "tof", "tip"
+WORLD_UP, WORLD, BODY, ARM, CAMERA, TOF, TIP = "world", "world_ned", "body", "arm", "camera", "tof", "tip"
 
 RED = Color(r=1.0, g=0.15, b=0.1, a=1.0)
 YELLOW = Color(r=1.0, g=0.85, b=0.0, a=1.0)
@@ -110,7 +112,15 @@ def transforms(
     q_wxyz: Sequence[float] | None = None,
 ) -> FrameTransforms:
     """The whole tree at one instant; world_ned -> body only when the pose is given."""
-    out: list[FrameTransform] = []
+    out: list[FrameTransform] = [
+        FrameTransform(
+            timestamp=stamp(t_ns),
+            parent_frame_id=WORLD_UP,
+            child_frame_id=WORLD,
+            translation=Vector3(x=0.0, y=0.0, z=0.0),
+            rotation=Quaternion(x=1.0, y=0.0, z=0.0, w=0.0),  # half a turn about north
+        )
+    ]
     if p_ned_m is not None and q_wxyz is not None:
         w, x, y, z = (float(c) for c in q_wxyz)
         out.append(

@@ -3,7 +3,8 @@ calls it). Every sink opened on the context gets the same messages: the MCAP fil
 (flightd.record.mcap_log) and the live WebSocket server (flightd.record.live).
 
 Channels (protobuf: Foxglove's built-in schemas, the file carries their FileDescriptorSet):
-    /tf                   FrameTransforms   world_ned -> body -> arm -> camera / tip, body -> tof
+    /tf                   FrameTransforms   world (z up) -> world_ned -> body -> arm -> camera / tip,
+                                            body -> tof
     /odometry             PoseInFrame       the vehicle in world_ned, every sample
     /camera               CompressedImage   JPEG of the pinhole-rectified image (frame `camera`)
     /camera/calibration   CameraCalibration the rectified image's pinhole, with every image

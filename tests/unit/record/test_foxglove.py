@@ -14,7 +14,7 @@ import pytest
 
 from flightd import msgs
 from flightd.perception.camera import KannalaBrandtCamera
-from flightd.perception.extrinsics import RigExtrinsics, apply_T
+from flightd.perception.extrinsics import RigExtrinsics, apply_T, make_T, rot_from_quat
 from flightd.record import foxglove_msgs as fm
 from flightd.record.jsonschema import json_schema
 from flightd.record.mcap_log import McapRecorder
@@ -193,6 +193,7 @@ def test_transform_tree_puts_the_camera_and_tip_where_the_rig_says(tmp_path):
     angle = 0.35
     tf = {(t.parent_frame_id, t.child_frame_id): t for t in _decoded_tf(rig, angle)}
     assert set(tf) == {
+        ("world", "world_ned"),
         ("world_ned", "body"),
         ("body", "arm"),
         ("arm", "camera"),
@@ -203,11 +204,13 @@ def test_transform_tree_puts_the_camera_and_tip_where_the_rig_says(tmp_path):
     def T(t):
         q = t["rotation"]
         w, x, y, z = (q.get(k, 0.0) for k in "wxyz")
-        from flightd.perception.extrinsics import make_T, rot_from_quat
-
         tr = t["translation"]
         return make_T(rot_from_quat((w, x, y, z)), [tr.get(k, 0.0) for k in "xyz"])
 
+    # world has z up: NED's down is its -z
+    np.testing.assert_allclose(
+        apply_T(T(tf["world", "world_ned"].d), [0.0, 0.0, 1.0]), [0.0, 0.0, -1.0], atol=1e-12
+    )
     T_body_cam = T(tf["body", "arm"].d) @ T(tf["arm", "camera"].d)
     np.testing.assert_allclose(T_body_cam, rig.T_body_cam(angle), atol=1e-9)
     p_tip = apply_T(T(tf["body", "arm"].d) @ T(tf["arm", "tip"].d), [0.0, 0.0, 0.0])
