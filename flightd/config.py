@@ -231,7 +231,11 @@ class LiveSection:
     host: str = param("127.0.0.1", doc="address the live server binds to (loopback unless set)")
     port: int = param(8765, "", 0, 65535, "TCP port of the live server (0: any free port, logged)")
     backlog: int = param(
-        256, "", 4, 65536, "messages queued per client (~0.2 s of every channel); beyond it the oldest are dropped"
+        256,
+        "",
+        4,
+        65536,
+        "messages queued per client (~0.2 s of every channel); beyond it the oldest are dropped",
     )
 
     def validate(self) -> None:
