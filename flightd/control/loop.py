@@ -401,13 +401,24 @@ class ControlTask:
 
 
 def step_gap_summary(gaps: collections.abc.Collection[float]) -> dict[str, Any]:
-    """Median and largest wall-clock gap between control steps (ms), over the gaps given."""
+    """Median, 99th percentile and largest wall-clock gap between control steps (ms), and how many
+    were late (over LATE_STEP_S), over the gaps given."""
     if not gaps:
-        return {"step_gaps": 0, "step_gap_median_ms": None, "step_gap_max_ms": None}
+        return {
+            "step_gaps": 0,
+            "step_gap_median_ms": None,
+            "step_gap_p99_ms": None,
+            "step_gap_max_ms": None,
+            "steps_late": 0,
+        }
+    ordered = sorted(gaps)
+    p99 = ordered[min(len(ordered) - 1, math.ceil(0.99 * len(ordered)) - 1)]
     return {
         "step_gaps": len(gaps),
         "step_gap_median_ms": round(statistics.median(gaps) * 1e3, 2),
-        "step_gap_max_ms": round(max(gaps) * 1e3, 1),
+        "step_gap_p99_ms": round(p99 * 1e3, 1),
+        "step_gap_max_ms": round(ordered[-1] * 1e3, 1),
+        "steps_late": sum(1 for g in ordered if g > LATE_STEP_S),
     }
 
 

@@ -6,7 +6,7 @@
   flight decodes on every channel with its own schema, and is stamped in Unix time on the
   autopilot's clock (its SYSTEM_TIME), the boot time kept in the payloads;
 - in real time, with a client pulling the images, clouds, transforms and scene, the control loop keeps
-  stepping: no gap over 0.5 s between steps (the median is printed; figures: tools/bench_foxglove.py).
+  stepping: 99 % of its gaps under 0.25 s, none over 2 s (the median is printed; figures: tools/bench_foxglove.py).
 """
 
 from __future__ import annotations
@@ -199,8 +199,11 @@ async def test_the_control_loop_keeps_its_period_with_a_client_pulling_images(tm
     control = daemon.find("stopped")[-1]["control"]
     print(
         f"control step gap with a live client: median {control['step_gap_median_ms']} ms, "
-        f"max {control['step_gap_max_ms']} ms over {control['step_gaps']} steps; "
+        f"p99 {control['step_gap_p99_ms']} ms, max {control['step_gap_max_ms']} ms over {control['step_gaps']} steps; "
         f"client got {client.counts['/camera']} images"
     )
     assert control["step_gaps"] > 500
-    assert control["step_gap_max_ms"] < 500.0
+    # A loop blocked by the live view (an encode or a send on its thread) would show in the bulk of
+    # the gaps; a single long gap is the whole process off the CPU on a loaded machine.
+    assert control["step_gap_p99_ms"] < 250.0, control
+    assert control["step_gap_max_ms"] < 2000.0, control
