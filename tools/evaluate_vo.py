@@ -1,18 +1,22 @@
 #!/usr/bin/env python3
-"""Evaluate the vision pose estimators and GPS-denied path following (issue 6).
+"""Evaluate the vision pose estimators: per frame pair, over long flights, and path following.
 
-Renders held-out rooms of flightd.vo.synth (seeded), runs every available estimator (classical,
-learned, learned_no_aug, ukf = IMU + classical odometry), reports the paper's metric (mean absolute
-roll / pitch / yaw error of the frame-to-frame relative pose, degrees, body axes) and ms per frame,
-then flies a 2 x 2 m square at 1.5 m and 0.5 m/s on the UKF estimate alone and reports the max and
-mean deviation of the TRUE trajectory from the path. See flightd/vo/evaluate.py for the details.
+Two metrics, under separate JSON names (see flightd/vo/evaluate.py and flightd/vo/flighteval.py):
+- per_frame_pair: mean absolute roll / pitch / yaw error of the relative pose between consecutive
+  frames (4 x 200 frames at 640x480). Not the paper's metric, so never compared with it.
+- flight_level: the paper's Fig. 9 metric, mean absolute error of the INTEGRATED roll / pitch / yaw
+  over simulated 10-minute flights (3 held-out rooms; 320x240 frames at 15 fps, i.e. every second
+  frame of a 30 fps camera; IMU 150 Hz), each estimator alone and fused with the IMU in the UKF,
+  plus evo's ATE / RPE. TUM files land in <out>/flights/flight_<i>/ for evo_ape / evo_rpe.
+Then flies a 2 x 2 m square on the UKF estimate alone (max / mean deviation of the TRUE path).
 
-    python tools/evaluate_vo.py                 # 4 x 200 frames at 640x480 + the flight (~3-6 min)
-    python tools/evaluate_vo.py --quick         # ~1 min
-    python tools/evaluate_vo.py --json > r.json # exactly one JSON object on stdout
-    python tools/evaluate_vo.py --no-flight --sequences 2 --frames 100 --out out/vo
+    python tools/evaluate_vo.py --json > r.json      # everything: ~30-40 min on one busy core
+    python tools/evaluate_vo.py --quick              # ~3 min: 30 s flight
+    python tools/evaluate_vo.py --no-flights         # per-pair rows and the square only (~5 min)
+    python tools/evaluate_vo.py --flights 3 --flight-min 10 --no-flight --sequences 1 --frames 20
 
-Writes out/vo/vo_eval.png (error bars per estimator with the paper's figures; path top view).
+Writes <out>/vo_eval.png (per-pair bars; path top view) and <out>/flights/vo_flight_attitude.png
+(attitude error over time; the paper's figures beside the like-for-like rows only).
 Progress goes to stderr. Timing runs on one core (cv2.setNumThreads(1), onnxruntime 1 thread).
 """
 
@@ -40,7 +44,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, help="trajectory / noise seed (default 0)")
     ap.add_argument("--side-m", type=float, help="side of the flown square, m (default 2)")
     ap.add_argument("--no-flight", action="store_true", help="skip the path-following flight")
-    ap.add_argument("--estimators", help="comma-separated subset of classical,learned,learned_no_aug,ukf")
+    ap.add_argument("--flights", type=int, help="long flights for the flight-level metric (default 3)")
+    ap.add_argument("--flight-min", type=float, help="minutes per long flight (default 10)")
+    ap.add_argument("--no-flights", action="store_true", help="skip the flight-level metric")
+    ap.add_argument(
+        "--estimators",
+        help="comma-separated subset of classical,learned,learned_no_aug,vbpet_mono,deepvo_mono,ukf",
+    )
     ap.add_argument(
         "--out", type=Path, default=Path("out/vo"), help="output folder for the PNG (default out/vo)"
     )
@@ -52,18 +62,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def print_table(res: dict[str, Any], file: Any) -> None:
     from flightd.vo.evaluate import ALL_ESTIMATORS, PAPER_FLOORS_DEG
 
+    def fmt(x: float | None, w: int, nd: int = 4) -> str:
+        return f"{'-':>{w}s}" if x is None else f"{x:{w}.{nd}f}"
+
+    print("per frame pair (relative pose between consecutive frames; NOT the paper's metric)", file=file)
     print(
         f"{'estimator':16s} {'roll°':>9s} {'pitch°':>9s} {'yaw°':>9s} {'max°':>8s} {'t mm':>7s} {'ms/frame':>9s} {'fail':>5s}",
         file=file,
     )
-
-    def fmt(x: float | None, w: int, nd: int = 4) -> str:
-        return f"{'-':>{w}s}" if x is None else f"{x:{w}.{nd}f}"
-
+    pair_rows = res["per_frame_pair"]["rows"]
     for name in ALL_ESTIMATORS:
-        if name not in res:
+        if name not in pair_rows:
             continue
-        row = res[name]
+        row = pair_rows[name]
         if row is None:
             print(f"{name:16s} {'missing':>9s}", file=file)
             continue
@@ -72,8 +83,33 @@ def print_table(res: dict[str, Any], file: Any) -> None:
             f"{fmt(row['max_deg'], 8, 3)} {fmt(row['trans_err_mm'], 7, 2)} {fmt(row['ms_per_frame'], 9, 1)} {row['failures']:5d}",
             file=file,
         )
-    for name, (r, p, y) in PAPER_FLOORS_DEG.items():
-        print(f"{name:16s} {r:9.2f} {p:9.2f} {y:9.2f}", file=file)
+    fl = res.get("flight_level")
+    if fl:
+        c = fl["config"]
+        print(
+            f"\nflight level (the paper's metric): integrated attitude, {c['n_flights']} x "
+            f"{c['duration_s'] / 60:g} min, {c['camera_fps_evaluated']:g} fps, IMU {c['imu_rate_hz']:g} Hz",
+            file=file,
+        )
+        print(
+            f"{'row':20s} {'roll°':>8s} {'pitch°':>8s} {'yaw°':>8s} {'ATE m':>7s} {'RPE1m m':>8s} "
+            f"{'ms':>6s}  like-for-like with",
+            file=file,
+        )
+        for name, row in fl["rows"].items():
+            cmp_ = fl["comparison"][name]
+            paper = cmp_["like_for_like_paper_row"]
+            verdict = (
+                "-" if paper is None else f"{paper}: {'beats' if cmp_['beats_like_for_like'] else 'behind'}"
+            )
+            print(
+                f"{name:20s} {fmt(row['roll_deg'], 8, 3)} {fmt(row['pitch_deg'], 8, 3)} {fmt(row['yaw_deg'], 8, 3)} "
+                f"{fmt(row['evo']['ate_rmse_m'], 7, 3)} {fmt(row['evo']['rpe_1m_trans_rmse_m'], 8, 3)} "
+                f"{fmt(row['ms_per_frame'], 6, 1)}  {verdict}",
+                file=file,
+            )
+        for name, (r, p, y) in PAPER_FLOORS_DEG.items():
+            print(f"{name:20s} {r:8.2f} {p:8.2f} {y:8.2f}", file=file)
     if res.get("path_max_dev_m") is not None:
         f = res["flight"]
         print(
@@ -100,6 +136,15 @@ def main(argv: list[str] | None = None) -> int:
     cfg = with_overrides(cfg, n_sequences=args.sequences, n_frames=args.frames, seed=args.seed)
     if args.estimators:
         cfg = replace(cfg, estimators=tuple(s.strip() for s in args.estimators.split(",") if s.strip()))
+    if args.no_flights:
+        cfg = replace(cfg, flights=None)
+    elif cfg.flights is not None and (args.flights is not None or args.flight_min is not None):
+        fl = cfg.flights
+        if args.flights is not None:
+            fl = replace(fl, n_flights=args.flights)
+        if args.flight_min is not None:
+            fl = replace(fl, flight=replace(fl.flight, duration_s=60.0 * args.flight_min))
+        cfg = replace(cfg, flights=fl)
     if args.no_flight:
         cfg = replace(cfg, flight=None)
     elif args.side_m is not None and cfg.flight is not None:

@@ -1,20 +1,28 @@
-"""Evaluation of the frame-to-frame pose estimators and of GPS-denied path following (issue 6).
+"""Evaluation of the frame-to-frame pose estimators, of the integrated attitude over long flights,
+and of GPS-denied path following.
 
-Metric (the paper's, Fig. 9): mean absolute roll / pitch / yaw error, in degrees, of the relative pose
-between consecutive frames. Each relative camera motion T_prev_curr is expressed in the body frame
-(FRD, forward camera: T_bprev_bcurr = T_body_cam T_prev_curr T_body_camᵀ) so roll, pitch and yaw are
-the drone's: about its forward, right and down axes. The error rotation R_trueᵀ R_est is decomposed
-Z-Y-X (``flightd.vo.poses.angle_errors_deg``).
+Two metrics, reported under separate names:
+
+- ``per_frame_pair``: mean absolute roll / pitch / yaw error, in degrees, of the relative pose
+  between consecutive frames. Each relative camera motion T_prev_curr is expressed in the body frame
+  (FRD, forward camera: T_bprev_bcurr = T_body_cam T_prev_curr T_body_camᵀ) and the error rotation
+  R_trueᵀ R_est is decomposed Z-Y-X (``flightd.vo.poses.angle_errors_deg``). This is NOT the paper's
+  metric: the paper's errors are of the attitude along a whole flight, where these add up.
+- ``flight_level`` (``flightd.vo.flighteval``): the paper's Fig. 9 metric, mean absolute error of
+  the INTEGRATED roll / pitch / yaw over long simulated flights, with and without the IMU, plus evo's
+  ATE / RPE. Only these figures carry a beats-the-paper flag, and only for rows whose inputs match
+  the paper method's.
 
 Data: held-out rooms of ``flightd.vo.synth`` (room seeds ``EVAL_ROOM_SEED0 + i``, away from the
 learned model's training rooms 1000+ and validation rooms 9000+), ``random_trajectory`` flights,
 Kinect-like depth noise (1.5 mm at 1 m, 2 % dropouts, as the learned model was trained with).
 Frames are rendered once and streamed through every estimator, so all see the same pairs.
 
-Estimators: ``classical`` (GFTT + KLT + PnP), ``learned`` / ``learned_no_aug`` (engineer D's ONNX
-VbPET-style network, when present), ``ukf`` (``VisualInertialUkf`` fusing a simulated 200 Hz IMU,
-noisy and biased, derived from the true trajectory, with the classical odometry; its relative pose
-is the fused motion between the clone and the current state after each update).
+Estimators: ``classical`` (GFTT + KLT + PnP), ``learned`` / ``learned_no_aug`` (the RGB-D VbPET-style
+network, when present), ``vbpet_mono`` / ``deepvo_mono`` (monocular RGB networks, ``flightd.vo.mono``,
+when present), ``ukf`` (``VisualInertialUkf`` fusing a simulated 200 Hz IMU, noisy and biased, derived
+from the true trajectory, with the classical odometry; its relative pose is the fused motion between
+the clone and the current state after each update).
 
 Path following: ``flightd.vo.flightsim.fly_path``.
 """
@@ -34,8 +42,10 @@ from numpy.typing import NDArray
 from flightd.vo.classical import ClassicalOdometry
 from flightd.vo.dataset import SEVEN_SCENES, Intrinsics, RgbdFrame
 from flightd.vo.estimator import RelativePose, RelativePoseEstimator
+from flightd.vo.flighteval import PAPER_FLIGHT_DEG, FlightEvalConfig, evaluate_flights
 from flightd.vo.flightsim import FlightConfig, FlightResult, fly_path
 from flightd.vo.imusim import imu_from_poses
+from flightd.vo.longflight import LongFlightConfig
 from flightd.vo.poses import angle_errors_deg, relative_pose
 from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward, random_trajectory
 from flightd.vo.ukf import ImuNoise, VisualInertialUkf
@@ -46,6 +56,7 @@ __all__ = [
     "PAPER_FLOORS_DEG",
     "EvalConfig",
     "evaluate_sequences",
+    "make_estimator",
     "make_learned",
     "quick_config",
     "run_evaluation",
@@ -54,13 +65,10 @@ __all__ = [
 F64 = NDArray[np.float64]
 
 EVAL_ROOM_SEED0 = 20_000  # held-out rooms: the learned model trains on 1000+ and validates on 9000+
-ALL_ESTIMATORS = ("classical", "learned", "learned_no_aug", "ukf")
-# The paper's Fig. 9 mean absolute roll / pitch / yaw errors, degrees.
-PAPER_FLOORS_DEG = {
-    "paper_vbpet": (0.07, 0.18, 0.31),
-    "paper_ukf": (0.19, 0.34, 0.47),
-    "paper_deepvo": (0.20, 0.31, 0.54),
-}
+ALL_ESTIMATORS = ("classical", "learned", "learned_no_aug", "vbpet_mono", "deepvo_mono", "ukf")
+# The paper's Fig. 9 mean absolute roll / pitch / yaw errors, degrees, of the attitude along a
+# 10-minute flight: comparable with the flight-level figures only, never with the per-pair ones.
+PAPER_FLOORS_DEG = PAPER_FLIGHT_DEG
 PATH_MAX_DEV_FLOOR_M = 0.05
 
 
@@ -78,11 +86,34 @@ class EvalConfig:
     estimators: tuple[str, ...] = ALL_ESTIMATORS
     imu_noise: ImuNoise = field(default_factory=ImuNoise)
     flight: FlightConfig | None = field(default_factory=FlightConfig)
+    flights: FlightEvalConfig | None = field(default_factory=FlightEvalConfig)  # flight-level metric
 
 
 def quick_config() -> EvalConfig:
-    """About a minute on one core: 2 short sequences and a 1 m square."""
-    return EvalConfig(n_sequences=2, n_frames=40, flight=FlightConfig(side_m=1.0))
+    """A few minutes on one core: 2 short sequences, a 1 m square and one 30 s flight."""
+    return EvalConfig(
+        n_sequences=2,
+        n_frames=40,
+        flight=FlightConfig(side_m=1.0),
+        flights=FlightEvalConfig(n_flights=1, flight=LongFlightConfig(duration_s=30.0)),
+    )
+
+
+def make_estimator(name: str) -> RelativePoseEstimator | str:
+    """The estimator ``name`` (any of ALL_ESTIMATORS but ukf), or why it is missing."""
+    if name == "classical":
+        return ClassicalOdometry()
+    if name in ("learned", "learned_no_aug"):
+        return make_learned(name)
+    if name in ("vbpet_mono", "deepvo_mono"):
+        try:
+            from flightd.vo import mono
+
+            est: RelativePoseEstimator = mono.MonoOdometry(mono.model_path(name), name=name)
+        except Exception as exc:  # no model file, bad sidecar, onnxruntime refusing the graph
+            return f"{type(exc).__name__}: {exc}"
+        return est
+    raise ValueError(f"unknown estimator {name!r}; known: {ALL_ESTIMATORS}")
 
 
 def make_learned(name: str) -> RelativePoseEstimator | str:
@@ -241,35 +272,40 @@ def run_evaluation(
     if estimators is None:
         estimators = {}
         for name in cfg.estimators:
-            if name == "classical":
-                estimators[name] = ClassicalOdometry()
-            elif name in ("learned", "learned_no_aug"):
-                est = make_learned(name)
-                if isinstance(est, str):
-                    missing[name] = est
-                else:
-                    estimators[name] = est
-            elif name != "ukf":
-                raise ValueError(f"unknown estimator {name!r}; known: {ALL_ESTIMATORS}")
+            if name == "ukf":
+                continue
+            est = make_estimator(name)
+            if isinstance(est, str):
+                missing[name] = est
+            else:
+                estimators[name] = est
     t0 = time.perf_counter()
     rows = evaluate_sequences(cfg, estimators, progress)
-    out: dict[str, Any] = {}
-    for name in cfg.estimators:
-        out[name] = rows.get(name)
+    out: dict[str, Any] = {
+        "per_frame_pair": {
+            "metric": (
+                "mean |error| of the relative pose between consecutive frames (body axes, degrees); "
+                "NOT the paper's metric (the paper's is the attitude along a 10-minute flight, see "
+                "flight_level), so no paper comparison is made on these"
+            ),
+            "comparable_with_paper": False,
+            "rows": {name: rows.get(name) for name in cfg.estimators},
+        }
+    }
     out["missing"] = sorted(missing)
     out["missing_reasons"] = missing
-    out["paper_floors_deg"] = {
-        k: dict(zip(("roll_deg", "pitch_deg", "yaw_deg"), v, strict=True))
-        for k, v in PAPER_FLOORS_DEG.items()
-    }
-    vb = PAPER_FLOORS_DEG["paper_vbpet"]
-    out["beats_paper_vbpet"] = {
-        name: all(
-            row[k] is not None and row[k] < f
-            for k, f in zip(("roll_deg", "pitch_deg", "yaw_deg"), vb, strict=True)
-        )
-        for name, row in rows.items()
-    }
+    if cfg.flights is not None:
+        fl_ests = {n: e for n, e in estimators.items()}
+        fl_dir = None if out_dir is None else out_dir / "flights"
+        out["flight_level"] = evaluate_flights(cfg.flights, fl_ests, fl_dir, progress)
+        out["beats_paper_like_for_like"] = {
+            name: {"paper_row": c["like_for_like_paper_row"], "beats": c["beats_like_for_like"]}
+            for name, c in out["flight_level"]["comparison"].items()
+            if "beats_like_for_like" in c
+        }
+    else:
+        out["flight_level"] = None
+        out["beats_paper_like_for_like"] = {}
     flight: FlightResult | None = None
     if cfg.flight is not None:
         flight = fly_path(cfg.flight, progress=progress)
@@ -320,6 +356,9 @@ def run_evaluation(
 def progress_total(cfg: EvalConfig) -> int:
     """Number of progress ticks ``run_evaluation`` makes (frames rendered)."""
     n = cfg.n_sequences * cfg.n_frames
+    if cfg.flights is not None:
+        fc = cfg.flights.flight
+        n += cfg.flights.n_flights * len(range(0, round(fc.duration_s * fc.rate_hz), fc.frame_every))
     if cfg.flight is not None:
         from flightd.vo.flightsim import PathReference, square_path
 
@@ -339,11 +378,9 @@ def plot(result: dict[str, Any], flight: FlightResult | None, png: Path) -> None
 
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
     ax = axes[0]
-    rows = [(n, result[n]) for n in ALL_ESTIMATORS if result.get(n)]
-    rows += [
-        (k, dict(zip(("roll_deg", "pitch_deg", "yaw_deg"), v, strict=True)))
-        for k, v in PAPER_FLOORS_DEG.items()
-    ]
+    pair_rows = result["per_frame_pair"]["rows"]
+    # No paper figures here: the paper's are flight-level (integrated attitude), not per pair.
+    rows = [(n, pair_rows[n]) for n in ALL_ESTIMATORS if pair_rows.get(n)]
     keys = ("roll_deg", "pitch_deg", "yaw_deg")
     x = np.arange(len(rows))
     for j, key in enumerate(keys):
@@ -352,7 +389,7 @@ def plot(result: dict[str, Any], flight: FlightResult | None, png: Path) -> None
     ax.set_xticks(x, [n for n, _ in rows], rotation=20)
     ax.set_yscale("log")
     ax.set_ylabel("mean |error| of frame-to-frame rotation, deg")
-    ax.set_title("relative pose error (held-out rendered rooms)")
+    ax.set_title("per frame pair: relative pose error (not the paper's metric)")
     ax.legend()
     if result.get("missing"):
         ax.text(

@@ -13,7 +13,9 @@ import pytest
 
 from flightd.vo.dataset import SEVEN_SCENES
 from flightd.vo.evaluate import EvalConfig, progress_total, run_evaluation
+from flightd.vo.flighteval import FlightEvalConfig
 from flightd.vo.flightsim import FlightConfig, PathReference, fly_path, path_deviation_m, square_path
+from flightd.vo.longflight import LongFlightConfig
 
 from ..tool_loader import load_tool
 
@@ -73,26 +75,61 @@ def test_flight_refuses_a_path_through_a_wall() -> None:
         fly_path(FlightConfig(side_m=3.9, center_ne_m=(2.0, 2.0), room_size_m=ROOM, intrinsics=SMALL))
 
 
+TINY_FLIGHTS = FlightEvalConfig(
+    n_flights=1,
+    flight=LongFlightConfig(duration_s=8.0, rate_hz=100.0, frame_every=10),
+    intrinsics=SMALL,
+    room_size_m=(5.0, 5.0, 2.5),
+)
+
+
 def test_run_evaluation_emits_complete_json_and_a_png(tmp_path: Path) -> None:
-    cfg = EvalConfig(n_sequences=1, n_frames=6, intrinsics=SMALL, room_size_m=ROOM, flight=TINY_FLIGHT)
+    cfg = EvalConfig(
+        n_sequences=1, n_frames=6, intrinsics=SMALL, room_size_m=ROOM, flight=TINY_FLIGHT, flights=None
+    )
     ticks: list[int] = []
     res = run_evaluation(cfg, tmp_path, progress=ticks.append)
     text = json.dumps(res, allow_nan=False)  # strict JSON: no NaN anywhere
     back = json.loads(text)
+    rows = back["per_frame_pair"]["rows"]
     for name in ("classical", "ukf"):
-        row = back[name]
+        row = rows[name]
         assert row["pairs"] == 5 and row["failures"] == 0
         for key in ("roll_deg", "pitch_deg", "yaw_deg", "ms_per_frame"):
             assert isinstance(row[key], float) and row[key] >= 0.0
         assert max(row["roll_deg"], row["pitch_deg"], row["yaw_deg"]) < 0.2  # generous at 160x120
     # Learned rows are either measured or reported as missing, never silently absent.
-    for name in ("learned", "learned_no_aug"):
-        assert name in back
-        assert (back[name] is None) == (name in back["missing"])
+    for name in ("learned", "learned_no_aug", "vbpet_mono", "deepvo_mono"):
+        assert name in rows
+        assert (rows[name] is None) == (name in back["missing"])
     assert 0.0 <= back["path_mean_dev_m"] <= back["path_max_dev_m"] < 0.05
     assert Path(back["png"]).is_file() and Path(back["png"]).stat().st_size > 10_000
     assert sum(ticks) == 6 + res["flight"]["frames"]  # evaluation frames rendered + flight frames
     assert progress_total(cfg) == pytest.approx(sum(ticks), abs=3)
+
+
+def test_per_frame_pair_figures_are_never_compared_with_the_paper(tmp_path: Path) -> None:
+    # The paper's figures are errors of the attitude along a 10-minute flight; per-pair errors are
+    # far smaller by construction, so a beats-the-paper flag on them would be meaningless.
+    cfg = EvalConfig(
+        n_sequences=1,
+        n_frames=6,
+        intrinsics=SMALL,
+        room_size_m=ROOM,
+        flight=None,
+        flights=TINY_FLIGHTS,
+        estimators=("classical", "ukf"),
+    )
+    res = json.loads(json.dumps(run_evaluation(cfg, None), allow_nan=False))
+    assert "beats_paper_vbpet" not in res
+    assert res["per_frame_pair"]["comparable_with_paper"] is False
+    assert "classical" not in res  # per-pair rows only under per_frame_pair
+    fl = res["flight_level"]
+    assert set(fl["rows"]) == {"classical", "ukf_classical", "imu_only"}
+    # Flags only on rows whose inputs are the paper method's: here only the UKF row.
+    assert set(res["beats_paper_like_for_like"]) == {"ukf_classical"}
+    assert res["beats_paper_like_for_like"]["ukf_classical"]["paper_row"] == "paper_ukf"
+    assert fl["comparison"]["classical"]["like_for_like_paper_row"] is None
 
 
 def test_evaluate_tool_prints_exactly_one_json_object(capsys: pytest.CaptureFixture[str]) -> None:
@@ -100,6 +137,7 @@ def test_evaluate_tool_prints_exactly_one_json_object(capsys: pytest.CaptureFixt
     rc = tool.main(
         [
             "--no-flight",
+            "--no-flights",
             "--sequences",
             "1",
             "--frames",
@@ -113,9 +151,9 @@ def test_evaluate_tool_prints_exactly_one_json_object(capsys: pytest.CaptureFixt
     assert rc == 0
     out = capsys.readouterr().out
     res = json.loads(out)  # the whole stdout is one object
-    assert set(res) >= {"classical", "ukf", "missing", "path_max_dev_m"}
-    assert res["path_max_dev_m"] is None
-    assert res["classical"]["pairs"] == 3
+    assert set(res) >= {"per_frame_pair", "flight_level", "missing", "path_max_dev_m"}
+    assert res["path_max_dev_m"] is None and res["flight_level"] is None
+    assert res["per_frame_pair"]["rows"]["classical"]["pairs"] == 3
 
 
 def test_table_printer_handles_missing_rows(capsys: pytest.CaptureFixture[str]) -> None:
@@ -132,8 +170,7 @@ def test_table_printer_handles_missing_rows(capsys: pytest.CaptureFixture[str]) 
     }
     tool.print_table(
         {
-            "classical": row,
-            "learned": None,
+            "per_frame_pair": {"rows": {"classical": row, "learned": None}},
             "missing": ["learned"],
             "missing_reasons": {"learned": "no model"},
             "path_max_dev_m": None,
@@ -141,7 +178,8 @@ def test_table_printer_handles_missing_rows(capsys: pytest.CaptureFixture[str]) 
         sys.stdout,
     )
     out = capsys.readouterr().out
-    assert "classical" in out and "missing" in out and "no model" in out and "paper_vbpet" in out
+    assert "classical" in out and "missing" in out and "no model" in out
+    assert "paper_vbpet" not in out  # no flight-level rows: nothing to set the paper's figures beside
 
 
 def test_bench_tool_times_classical_and_ukf() -> None:
