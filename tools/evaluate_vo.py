@@ -48,6 +48,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--flight-min", type=float, help="minutes per long flight (default 10)")
     ap.add_argument("--no-flights", action="store_true", help="skip the flight-level metric")
     ap.add_argument(
+        "--flight-runs",
+        help="only fly these long flights (comma-separated indices) into <out>/flights and exit; a "
+        "later run with the same settings reads them back (lets flights run as parallel processes)",
+    )
+    ap.add_argument(
         "--estimators",
         help="comma-separated subset of classical,learned,learned_no_aug,vbpet_mono,deepvo_mono,ukf",
     )
@@ -124,6 +129,30 @@ def print_table(res: dict[str, Any], file: Any) -> None:
             print(f"missing {name}: {res['missing_reasons'][name]}", file=file)
 
 
+def fly_only(cfg: Any, indices: list[int], out_dir: Path) -> int:
+    from tqdm import tqdm
+
+    from flightd.vo.evaluate import make_estimator
+    from flightd.vo.flighteval import run_flight_cached
+
+    if cfg.flights is None:
+        raise SystemExit("--flight-runs needs the flight-level metric (drop --no-flights)")
+    ests = {}
+    for name in cfg.estimators:
+        if name != "ukf":
+            est = make_estimator(name)
+            if not isinstance(est, str):
+                ests[name] = est
+    fc = cfg.flights.flight
+    n = len(range(0, round(fc.duration_s * fc.rate_hz), fc.frame_every))
+    walls = {}
+    for i in indices:
+        with tqdm(total=n, desc=f"flight {i}", file=sys.stderr, unit="f") as bar:
+            walls[i] = round(run_flight_cached(cfg.flights, i, ests, out_dir, bar.update).wall_s, 1)
+    print(json.dumps({"flown": indices, "estimators": list(ests), "wall_s": walls, "dir": str(out_dir)}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import cv2
@@ -149,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = replace(cfg, flight=None)
     elif args.side_m is not None and cfg.flight is not None:
         cfg = replace(cfg, flight=replace(cfg.flight, side_m=args.side_m))
+    if args.flight_runs:
+        return fly_only(cfg, [int(i) for i in args.flight_runs.split(",")], args.out / "flights")
     with tqdm(total=progress_total(cfg), desc="frames", file=sys.stderr, unit="f") as bar:
         res = run_evaluation(cfg, None if args.no_plot else args.out, progress=bar.update)
     if args.json:

@@ -27,6 +27,8 @@ TUM files (``gt.txt`` and ``<row>.txt`` per flight) so ``evo_ape tum gt.txt est.
 from __future__ import annotations
 
 import copy
+import hashlib
+import json
 import math
 import time
 from collections.abc import Callable
@@ -122,6 +124,7 @@ class FlightRun:
     ms: dict[str, list[float]]
     failures: dict[str, int]
     rejected: dict[str, int]
+    wall_s: float = 0.0
 
 
 def euler_batch(T: F64) -> F64:
@@ -154,6 +157,7 @@ def run_flight(
     estimators: dict[str, RelativePoseEstimator],
     progress: Callable[[int], None] | None = None,
 ) -> FlightRun:
+    t_start = time.perf_counter()
     scene = RoomScene(cfg.room_seed(i), size_m=cfg.room_size_m)
     rng = np.random.default_rng(cfg.trajectory_seed(i))
     flight: LongFlight = long_flight(scene, rng, cfg.flight)
@@ -222,7 +226,65 @@ def run_flight(
         prev = curr
         if progress is not None:
             progress(1)
-    return FlightRun(i, cfg.room_seed(i), idx / cfg.flight.rate_hz, T_true, T_est, ms, failures, rejected)
+    return FlightRun(
+        i,
+        cfg.room_seed(i),
+        idx / cfg.flight.rate_hz,
+        T_true,
+        T_est,
+        ms,
+        failures,
+        rejected,
+        time.perf_counter() - t_start,
+    )
+
+
+def _run_key(cfg: FlightEvalConfig, i: int, estimators: dict[str, RelativePoseEstimator]) -> str:
+    # Model sidecars (training record included) tell a retrained model from the cached one.
+    models = {
+        n: hashlib.sha1(json.dumps(getattr(e, "meta", None), sort_keys=True).encode()).hexdigest()
+        for n, e in estimators.items()
+    }
+    return json.dumps([repr(cfg), i, models], sort_keys=True)
+
+
+def run_flight_cached(
+    cfg: FlightEvalConfig,
+    i: int,
+    estimators: dict[str, RelativePoseEstimator],
+    out_dir: Path | None,
+    progress: Callable[[int], None] | None = None,
+) -> FlightRun:
+    """``run_flight``, stored as ``out_dir/flight_<i>/run.npz`` and read back when its key matches."""
+    if out_dir is None:
+        return run_flight(cfg, i, estimators, progress)
+    path = out_dir / f"flight_{i}" / "run.npz"
+    key = _run_key(cfg, i, estimators)
+    if path.is_file():
+        d = np.load(path, allow_pickle=False)
+        if str(d["key"]) == key:
+            meta = json.loads(str(d["meta"]))
+            rows = meta["rows"]
+            return FlightRun(
+                i,
+                cfg.room_seed(i),
+                d["t_s"],
+                d["T_true"],
+                {r: d[f"T_{r}"] for r in rows},
+                {r: list(d[f"ms_{r}"]) for r in rows},
+                meta["failures"],
+                meta["rejected"],
+                float(meta["wall_s"]),
+            )
+    run = run_flight(cfg, i, estimators, progress)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = list(run.T_est)
+    meta = {"rows": rows, "failures": run.failures, "rejected": run.rejected, "wall_s": run.wall_s}
+    arrays = {f"T_{r}": run.T_est[r] for r in rows} | {f"ms_{r}": np.asarray(run.ms[r]) for r in rows}
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, key=key, meta=json.dumps(meta), t_s=run.t_s, T_true=run.T_true, **arrays)
+    tmp.replace(path)
+    return run
 
 
 # -- evo ------------------------------------------------------------------------------------------
@@ -381,10 +443,15 @@ def evaluate_flights(
     out_dir: Path | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
-    """Fly every flight through every estimator; the flight-level JSON section."""
+    """Fly every flight through every estimator; the flight-level JSON section.
+
+    With ``out_dir``, a flight already flown by ``run_flight_cached`` with the same configuration
+    and estimators is read back instead of flown again (flights can run as separate processes).
+    """
     t0 = time.perf_counter()
-    runs = [run_flight(cfg, i, estimators, progress) for i in range(cfg.n_flights)]
+    runs = [run_flight_cached(cfg, i, estimators, out_dir, progress) for i in range(cfg.n_flights)]
     wall = time.perf_counter() - t0
+    flown_wall = sum(r.wall_s for r in runs)
     rows = summarize(runs, out_dir)
     n_frames = len(runs[0].t_s)
     out: dict[str, Any] = {
@@ -417,7 +484,8 @@ def evaluate_flights(
             },
         },
         "wall_s": round(wall, 1),
-        "wall_s_per_flight_minute": round(wall / cfg.n_flights / (cfg.flight.duration_s / 60.0), 1),
+        "flight_wall_s": [round(r.wall_s, 1) for r in runs],
+        "wall_s_per_flight_minute": round(flown_wall / cfg.n_flights / (cfg.flight.duration_s / 60.0), 1),
     }
     if out_dir is not None:
         out["tum_dir"] = str(out_dir)

@@ -149,3 +149,31 @@ def test_evaluate_flights_writes_tum_files_evo_can_read(tmp_path: Path) -> None:
     assert gt.num_poses == 80
     assert Path(back["png"]).is_file()
     assert back["flights"][0]["room_seed"] == cfg.room_seed(0)
+
+
+class _MustNotRun:
+    name = "classical"
+
+    def reset(self) -> None:
+        pass
+
+    def estimate(self, *args: object) -> None:
+        raise AssertionError("the cached flight was flown again")
+
+
+def test_flown_flights_are_read_back_from_the_output_folder(tmp_path: Path) -> None:
+    cfg = FlightEvalConfig(
+        n_flights=1,
+        flight=LongFlightConfig(duration_s=3.0, rate_hz=100.0, frame_every=10),
+        intrinsics=SEVEN_SCENES.scaled(0.25),
+        room_size_m=(5.0, 5.0, 2.5),
+        fuse=("classical",),
+        imu_only=False,
+    )
+    first = evaluate_flights(cfg, {"classical": ClassicalOdometry()}, tmp_path)
+    again = evaluate_flights(cfg, {"classical": _MustNotRun()}, tmp_path)  # type: ignore[dict-item]
+    assert again["rows"] == first["rows"]
+    # Another configuration is flown, not read back.
+    other = FlightEvalConfig(**{**cfg.__dict__, "seed": 1})
+    with pytest.raises(AssertionError, match="flown again"):
+        evaluate_flights(other, {"classical": _MustNotRun()}, tmp_path)  # type: ignore[dict-item]
