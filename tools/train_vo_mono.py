@@ -4,6 +4,7 @@
     python tools/train_vo_mono.py --arch vbpet  --out flightd/models/vo_vbpet_mono.onnx
     python tools/train_vo_mono.py --arch deepvo --out flightd/models/vo_deepvo_mono.onnx
     python tools/train_vo_mono.py --arch vbpet --augment none --seed 1 --no-export --json
+    python tools/train_vo_mono.py --sweep 0,1,2 --steps 150 --json   # augmentation on/off x seeds
 
 Architectures (same stem, same LSTM cell, same head):
 - vbpet: conv stem + residual blocks, an ACMix-style block (1x1 q/k/v projections shared by a
@@ -287,7 +288,44 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--out", type=Path, help="ONNX path (sidecar .json beside it)")
     ap.add_argument("--no-export", action="store_true")
     ap.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    ap.add_argument(
+        "--sweep",
+        help="comma-separated seeds: train with and without augmentation for each (no export) and "
+        "report held-out error and train/held-out gap, mean and spread over the seeds",
+    )
     return ap.parse_args(argv)
+
+
+def sweep(args: argparse.Namespace) -> dict[str, Any]:
+    seeds = [int(s) for s in args.sweep.split(",")]
+    runs: dict[str, list[dict[str, Any]]] = {"none": [], "mbda+sliding": []}
+    for seed in seeds:
+        for aug in runs:
+            a = argparse.Namespace(**{**vars(args), "seed": seed, "augment": aug, "no_export": True})
+            r = train(a)
+            runs[aug].append(r)
+            print(f"sweep: {aug} seed {seed}: val {r['val']['rot_err_deg_mean']:.3f} deg", file=sys.stderr)
+    keys = {
+        "val_rot_err_deg": lambda r: r["val"]["rot_err_deg_mean"],
+        "val_window_rot_err_deg": lambda r: r["val"]["window_rot_err_deg_mean"],
+        "val_t_err_cm": lambda r: r["val"]["t_err_cm_mean"],
+        "train_rot_err_deg": lambda r: r["train_subset"]["rot_err_deg_mean"],
+        "gap_rot_err_deg": lambda r: r["gap_rot_err_deg"],
+        "gap_window_rot_err_deg": lambda r: r["gap_window_rot_err_deg"],
+    }
+    summary = {
+        aug: {
+            k: {
+                "mean": float(np.mean([f(r) for r in rs])),
+                "std": float(np.std([f(r) for r in rs])),
+                "per_seed": [float(f(r)) for r in rs],
+            }
+            for k, f in keys.items()
+        }
+        | {"train_samples": rs[0]["train_samples"]}
+        for aug, rs in runs.items()
+    }
+    return {"arch": args.arch, "seeds": seeds, "steps": args.steps, "batch": args.batch, "summary": summary}
 
 
 def train(args: argparse.Namespace) -> dict[str, Any]:
@@ -385,6 +423,10 @@ def export(net: MonoNet, spec: MonoSpec, out: Path, info: dict[str, Any]) -> Non
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.sweep:
+        res = sweep(args)
+        print(json.dumps(res) if args.json else json.dumps(res["summary"], indent=1))
+        return 0
     res = train(args)
     if args.json:
         print(json.dumps(res))

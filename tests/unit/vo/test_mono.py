@@ -143,3 +143,30 @@ def test_shipped_model_is_small_and_sees_rotation(name: str) -> None:
 
         yaws.append(log_so3(r.T_prev_curr[:3, :3])[1])
     assert np.mean(yaws) == pytest.approx(yaw_rate, rel=0.5)
+
+
+def test_augmentation_sweep_reports_both_settings_with_spread(tmp_path: Path) -> None:
+    tool = _tool()
+    args = tool.parse_args(
+        [
+            "--sweep",
+            "0,1",
+            "--steps",
+            "1",
+            "--batch",
+            "1",
+            "--train-rooms",
+            "1",
+            "--val-rooms",
+            "1",
+            "--cache",
+            str(tmp_path / "cache"),
+        ]
+    )
+    res = tool.sweep(args)
+    s = res["summary"]
+    assert set(s) == {"none", "mbda+sliding"}
+    assert s["mbda+sliding"]["train_samples"] > 3 * s["none"]["train_samples"]  # same frames, more samples
+    for aug in s:
+        g = s[aug]["gap_rot_err_deg"]
+        assert len(g["per_seed"]) == 2 and g["std"] == pytest.approx(np.std(g["per_seed"]))
