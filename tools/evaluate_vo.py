@@ -6,7 +6,7 @@ Two metrics, under separate JSON names (see flightd/vo/evaluate.py and flightd/v
   frames (4 x 200 frames at 640x480). Not the paper's metric, so never compared with it.
 - flight_level: the paper's Fig. 9 metric, mean absolute error of the INTEGRATED roll / pitch / yaw
   over simulated 10-minute flights (3 held-out rooms; 320x240 frames at 15 fps, i.e. every second
-  frame of a 30 fps camera; IMU 150 Hz), each estimator alone and fused with the IMU in the UKF,
+  frame of a 30 fps camera; IMU 75 Hz), each estimator alone and fused with the IMU in the UKF,
   plus evo's ATE / RPE. TUM files land in <out>/flights/flight_<i>/ for evo_ape / evo_rpe.
 Then flies a 2 x 2 m square on the UKF estimate alone (max / mean deviation of the TRUE path).
 

@@ -248,6 +248,47 @@ def _run_key(cfg: FlightEvalConfig, i: int, estimators: dict[str, RelativePoseEs
     return json.dumps([repr(cfg), i, models], sort_keys=True)
 
 
+def _load_run(
+    path: Path, cfg: FlightEvalConfig, i: int, estimators: dict[str, RelativePoseEstimator]
+) -> FlightRun | None:
+    """The stored run at ``path`` if its estimators are all in ``estimators`` and its key matches."""
+    d = np.load(path, allow_pickle=False)
+    meta = json.loads(str(d["meta"]))
+    group = meta["estimators"]
+    if not all(n in estimators for n in group):
+        return None
+    if str(d["key"]) != _run_key(cfg, i, {n: estimators[n] for n in group}):
+        return None
+    rows = meta["rows"]
+    return FlightRun(
+        i,
+        cfg.room_seed(i),
+        d["t_s"],
+        d["T_true"],
+        {r: d[f"T_{r}"] for r in rows},
+        {r: list(d[f"ms_{r}"]) for r in rows},
+        meta["failures"],
+        meta["rejected"],
+        float(meta["wall_s"]),
+    )
+
+
+def _save_run(path: Path, run: FlightRun, key: str, group: list[str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = list(run.T_est)
+    meta = {
+        "estimators": group,
+        "rows": rows,
+        "failures": run.failures,
+        "rejected": run.rejected,
+        "wall_s": run.wall_s,
+    }
+    arrays = {f"T_{r}": run.T_est[r] for r in rows} | {f"ms_{r}": np.asarray(run.ms[r]) for r in rows}
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, key=key, meta=json.dumps(meta), t_s=run.t_s, T_true=run.T_true, **arrays)
+    tmp.replace(path)
+
+
 def run_flight_cached(
     cfg: FlightEvalConfig,
     i: int,
@@ -255,36 +296,39 @@ def run_flight_cached(
     out_dir: Path | None,
     progress: Callable[[int], None] | None = None,
 ) -> FlightRun:
-    """``run_flight``, stored as ``out_dir/flight_<i>/run.npz`` and read back when its key matches."""
+    """``run_flight``, stored as ``out_dir/flight_<i>/run_<estimators>.npz``.
+
+    Stored runs of any subsets of ``estimators`` with the same settings and models are read back
+    and merged (flights and estimator groups can be flown by separate processes); only the
+    estimators none of them covers are flown.
+    """
     if out_dir is None:
         return run_flight(cfg, i, estimators, progress)
-    path = out_dir / f"flight_{i}" / "run.npz"
-    key = _run_key(cfg, i, estimators)
-    if path.is_file():
-        d = np.load(path, allow_pickle=False)
-        if str(d["key"]) == key:
-            meta = json.loads(str(d["meta"]))
-            rows = meta["rows"]
-            return FlightRun(
-                i,
-                cfg.room_seed(i),
-                d["t_s"],
-                d["T_true"],
-                {r: d[f"T_{r}"] for r in rows},
-                {r: list(d[f"ms_{r}"]) for r in rows},
-                meta["failures"],
-                meta["rejected"],
-                float(meta["wall_s"]),
-            )
-    run = run_flight(cfg, i, estimators, progress)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rows = list(run.T_est)
-    meta = {"rows": rows, "failures": run.failures, "rejected": run.rejected, "wall_s": run.wall_s}
-    arrays = {f"T_{r}": run.T_est[r] for r in rows} | {f"ms_{r}": np.asarray(run.ms[r]) for r in rows}
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, key=key, meta=json.dumps(meta), t_s=run.t_s, T_true=run.T_true, **arrays)
-    tmp.replace(path)
-    return run
+    folder = out_dir / f"flight_{i}"
+    parts: list[FlightRun] = []
+    covered: set[str] = set()
+    for path in sorted(folder.glob("run_*.npz")) if folder.is_dir() else []:
+        if path.name.endswith(".tmp.npz"):
+            continue
+        got = _load_run(path, cfg, i, estimators)
+        if got is not None and not set(got.T_est) <= covered:
+            parts.append(got)
+            covered |= set(got.T_est)
+    todo = {n: e for n, e in estimators.items() if n not in covered}
+    if todo or not parts:
+        run = run_flight(cfg, i, todo, progress)
+        _save_run(folder / f"run_{'+'.join(todo) or 'none'}.npz", run, _run_key(cfg, i, todo), list(todo))
+        parts.append(run)
+    merged = parts[0]
+    for extra in parts[1:]:
+        for r in extra.T_est:
+            if r not in merged.T_est:
+                merged.T_est[r] = extra.T_est[r]
+                merged.ms[r] = extra.ms[r]
+                merged.failures[r] = extra.failures[r]
+                merged.rejected[r] = extra.rejected[r]
+        merged.wall_s += extra.wall_s
+    return merged
 
 
 # -- evo ------------------------------------------------------------------------------------------

@@ -177,3 +177,21 @@ def test_flown_flights_are_read_back_from_the_output_folder(tmp_path: Path) -> N
     other = FlightEvalConfig(**{**cfg.__dict__, "seed": 1})
     with pytest.raises(AssertionError, match="flown again"):
         evaluate_flights(other, {"classical": _MustNotRun()}, tmp_path)  # type: ignore[dict-item]
+
+
+def test_estimator_groups_flown_apart_are_merged(tmp_path: Path) -> None:
+    from flightd.vo.flighteval import run_flight_cached
+
+    cfg = FlightEvalConfig(
+        n_flights=1,
+        flight=LongFlightConfig(duration_s=3.0, rate_hz=100.0, frame_every=10),
+        intrinsics=SEVEN_SCENES.scaled(0.25),
+        room_size_m=(5.0, 5.0, 2.5),
+        fuse=("classical",),
+    )
+    run_flight_cached(cfg, 0, {"classical": ClassicalOdometry()}, tmp_path)
+    other = ClassicalOdometry()
+    other.name = "other"
+    res = evaluate_flights(cfg, {"classical": _MustNotRun(), "other": other}, tmp_path)  # type: ignore[dict-item]
+    assert set(res["rows"]) == {"classical", "ukf_classical", "imu_only", "other"}
+    assert res["rows"]["other"]["roll_deg"] == pytest.approx(res["rows"]["classical"]["roll_deg"])
