@@ -5,7 +5,7 @@ Two metrics, under separate JSON names (see flightd/vo/evaluate.py and flightd/v
 - per_frame_pair: mean absolute roll / pitch / yaw error of the relative pose between consecutive
   frames (4 x 200 frames at 640x480). Not the paper's metric, so never compared with it.
 - flight_level: the paper's Fig. 9 metric, mean absolute error of the INTEGRATED roll / pitch / yaw
-  over simulated 10-minute flights (3 held-out rooms; 320x240 frames at 15 fps, i.e. every second
+  over simulated 10-minute flights (3 held-out rooms; 320x240 frames at 7.5 fps, i.e. every fourth
   frame of a 30 fps camera; IMU 75 Hz), each estimator alone and fused with the IMU in the UKF,
   plus evo's ATE / RPE. TUM files land in <out>/flights/flight_<i>/ for evo_ape / evo_rpe.
 Then flies a 2 x 2 m square on the UKF estimate alone (max / mean deviation of the TRUE path).
@@ -47,6 +47,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--flights", type=int, help="long flights for the flight-level metric (default 3)")
     ap.add_argument("--flight-min", type=float, help="minutes per long flight (default 10)")
     ap.add_argument("--no-flights", action="store_true", help="skip the flight-level metric")
+    ap.add_argument("--fuse", help="estimators fused with the IMU in the UKF (default classical,vbpet_mono)")
+    ap.add_argument("--no-imu-only", action="store_true", help="no imu_only row in the flight-level metric")
     ap.add_argument(
         "--flight-runs",
         help="only fly these long flights (comma-separated indices) into <out>/flights and exit; a "
@@ -174,6 +176,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.flight_min is not None:
             fl = replace(fl, flight=replace(fl.flight, duration_s=60.0 * args.flight_min))
         cfg = replace(cfg, flights=fl)
+    if cfg.flights is not None and args.fuse is not None:
+        cfg = replace(cfg, flights=replace(cfg.flights, fuse=tuple(x for x in args.fuse.split(",") if x)))
+    if cfg.flights is not None and args.no_imu_only:
+        cfg = replace(cfg, flights=replace(cfg.flights, imu_only=False))
     if args.no_flight:
         cfg = replace(cfg, flight=None)
     elif args.side_m is not None and cfg.flight is not None:

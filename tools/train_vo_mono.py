@@ -14,9 +14,10 @@ Architectures (same stem, same LSTM cell, same head):
   CNN + LSTM, no attention, no pyramid pooling).
 
 Data (rendered once per setting, cached under --cache): flightd.vo.synth rooms 1000+ (training)
-and 9000+ (validation), one 121-frame flight per room at 15 fps (the flight-level evaluation's
-rate), 320x240 frames resized by flightd.vo.mono.preprocess_rgb. Samples are 9-frame index arrays
-(8 pairs, the LSTM's training horizon):
+and 9000+ (validation), one 121-frame flight per room at 15 fps (every second frame of a 30 fps
+camera; the flight-level evaluation runs at 7.5 fps), 320x240 frames resized by
+flightd.vo.mono.preprocess_rgb. Samples are 9-frame index arrays (8 pairs, the LSTM's training
+horizon):
 - augment none: consecutive disjoint windows of the flight.
 - augment mbda+sliding: sliding windows with stride 2 plus windows over 5 MbDA sub-sequences
   (flightd.vo.augment: deleted frames, faster apparent motion), the paper's two augmentations.

@@ -32,7 +32,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -99,7 +99,7 @@ class FlightEvalConfig:
     seed: int = 0  # trajectories, IMU noise and biases, depth noise
     depth_sigma_mm_at_1m: float = 1.5
     depth_invalid_fraction: float = 0.02
-    fuse: tuple[str, ...] = ("classical", "learned", "vbpet_mono")  # estimators with a UKF row
+    fuse: tuple[str, ...] = ("classical", "vbpet_mono")  # estimators with a UKF row
     imu_only: bool = True
     imu_noise: ImuNoise = field(default_factory=ImuNoise)
     gyro_bias_sigma_radps: float = 0.002
@@ -245,7 +245,10 @@ def _run_key(cfg: FlightEvalConfig, i: int, estimators: dict[str, RelativePoseEs
         n: hashlib.sha1(json.dumps(getattr(e, "meta", None), sort_keys=True).encode()).hexdigest()
         for n, e in estimators.items()
     }
-    return json.dumps([repr(cfg), i, models], sort_keys=True)
+    # Which rows a group adds (fuse, imu_only) and how many flights are asked for do not change a
+    # flight, so they are not part of its key.
+    base = replace(cfg, fuse=(), imu_only=False, n_flights=0)
+    return json.dumps([repr(base), i, models], sort_keys=True)
 
 
 def _load_run(
@@ -515,6 +518,12 @@ def evaluate_flights(
             "n_flights": cfg.n_flights,
             "duration_s": cfg.flight.duration_s,
             "camera_fps_evaluated": cfg.flight.fps,
+            "frame_rate_note": (
+                f"frames every {cfg.flight.frame_every} IMU samples ({cfg.flight.fps:g} fps): a 30 fps camera "
+                "subsampled to bound the evaluation cost on a shared machine; the "
+                "RGB-D learned models were trained on 30 fps pairs, the monocular ones on 15 fps "
+                "pairs, so both see larger motions per pair here than in training"
+            ),
             "frames_per_flight": n_frames,
             "imu_rate_hz": cfg.flight.rate_hz,
             "resolution": [cfg.intrinsics.width, cfg.intrinsics.height],

@@ -37,7 +37,7 @@ F64 = NDArray[np.float64]
 class LongFlightConfig:
     duration_s: float = 600.0
     rate_hz: float = 75.0  # sample (IMU) rate; camera frames are every `frame_every` samples
-    frame_every: int = 5  # 75 Hz / 5 = 15 fps (every second frame of a 30 fps camera)
+    frame_every: int = 10  # 75 Hz / 10 = 7.5 fps (every fourth frame of a 30 fps camera)
     margin_m: float = 0.6
     segment_len_m: tuple[float, float] = (0.8, 3.0)
     mean_speed_mps: tuple[float, float] = (0.25, 0.6)  # per segment; the peak is 1.875x this
