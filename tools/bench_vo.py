@@ -43,7 +43,7 @@ def bench(n_frames: int = 60, *, seed: int = 0, estimators: tuple[str, ...] | No
 
     from flightd.vo.classical import ClassicalOdometry
     from flightd.vo.dataset import SEVEN_SCENES, RgbdFrame
-    from flightd.vo.evaluate import ALL_ESTIMATORS, EVAL_ROOM_SEED0, make_learned
+    from flightd.vo.evaluate import ALL_ESTIMATORS, EVAL_ROOM_SEED0, make_estimator
     from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward, random_trajectory
     from flightd.vo.ukf import VisualInertialUkf
 
@@ -72,7 +72,7 @@ def bench(n_frames: int = 60, *, seed: int = 0, estimators: tuple[str, ...] | No
         if name == "classical":
             est: Any = ClassicalOdometry()
         else:
-            made = make_learned(name)
+            made = make_estimator(name)
             if isinstance(made, str):
                 out[name] = None
                 out["missing"].append(name)
