@@ -4,6 +4,10 @@ two processes on loopback. Scores the TRUE trajectory (the simulator's truth log
 specified path: the plan's square at take-off altitude, placed at the true take-off point.
 
     .venv/bin/python tools/fly_gps_denied.py [--speed X] [--seed N] [--plot out/gps_denied.png] [--json]
+    .venv/bin/python tools/fly_gps_denied.py --laps 5 --estimator learned --json   # ~5 min
+
+--laps N flies the profile's square N times in a row (a longer GPS-denied flight: the odometry's
+drift adds up); --estimator picks vision_odometry.estimator (classical or learned).
 
 Prints max and mean deviation of the true position from the path while the square is flown (from
 the first move's start to the land step), the vision-estimate error (autopilot estimate - truth),
@@ -76,6 +80,22 @@ def planned_path(profile_path: str, start_ned_m: np.ndarray) -> tuple[np.ndarray
     return np.array(wps), first_move, land
 
 
+def laps_profile(profile_path: str, laps: int, folder: str) -> str:
+    """A copy of the profile whose plan flies its move legs (with their holds) ``laps`` times."""
+    import yaml
+
+    doc = yaml.safe_load(Path(profile_path).read_text())
+    steps = doc["control"]["plan"]
+    actions = [s["action"] for s in steps]
+    if "move" not in actions or "land" not in actions:
+        raise ValueError(f"{profile_path}: the plan needs move steps and a land step")
+    first, land = actions.index("move"), actions.index("land")
+    doc["control"]["plan"] = steps[:first] + steps[first:land] * laps + steps[land:]
+    out = Path(folder) / f"{Path(profile_path).stem}_x{laps}.yaml"
+    out.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return str(out)
+
+
 def score(truth: list[dict[str, Any]], steps_t: dict[int, float], profile_path: str) -> dict[str, Any]:
     t = np.array([r["t_s"] for r in truth])
     p = np.array([r["p_ned_m"] for r in truth])
@@ -141,10 +161,21 @@ def _keep_logs(where: Path, lines: dict[str, list[str]], truth: list[dict[str, A
 
 
 async def fly(
-    speed: float, seed: int, profile: str, scenario: str, quiet: bool, logs: str | None = None
+    speed: float,
+    seed: int,
+    profile: str,
+    scenario: str,
+    quiet: bool,
+    logs: str | None = None,
+    *,
+    laps: int = 1,
+    estimator: str | None = None,
 ) -> dict[str, Any]:
     ports = SitlPorts.pick()
     with tempfile.TemporaryDirectory(prefix="gps-denied-") as tmp:
+        if laps > 1:
+            profile = laps_profile(profile, laps, tmp)
+        overrides = [] if estimator is None else [f"vision_odometry.estimator={estimator}"]
         truth_path = str(Path(tmp) / "truth.jsonl")
         sim = await start_sim(
             ports, scenario=scenario, speed=speed, seed=seed, truth_log=truth_path, extra=("--vo-port", "0")
@@ -153,7 +184,7 @@ async def fly(
         gcs = GcsObserver(ports.gcs)
         await gcs.start()
         daemon = await start_daemon(
-            ports, profile=profile, overrides=(f"vision_odometry.sim_port={vo_port}",)
+            ports, profile=profile, overrides=(f"vision_odometry.sim_port={vo_port}", *overrides)
         )
         t0 = time.monotonic()
         seen = 0
@@ -169,7 +200,8 @@ async def fly(
             seen = len(daemon.find("plan step"))
 
         try:
-            reason = await watch_flight(daemon, gcs, FLIGHT_TIMEOUT_S / max(1.0, speed), progress, poll_s=0.2)
+            timeout = FLIGHT_TIMEOUT_S * (1.0 + 0.8 * (laps - 1)) / max(1.0, speed)
+            reason = await watch_flight(daemon, gcs, timeout, progress, poll_s=0.2)
         finally:
             await daemon.stop()
             await gcs.close()
@@ -177,8 +209,10 @@ async def fly(
         truth = read_truth(truth_path)
         if logs:
             _keep_logs(Path(logs), {p.name: p.lines for p in (sim, daemon)}, truth)
-    steps_t = {int(e["index"]): float(e["t_s"]) for e in daemon.find("plan step")}
-    result: dict[str, Any] = score(truth, steps_t, profile) if truth else {"finished": False}
+        steps_t = {int(e["index"]): float(e["t_s"]) for e in daemon.find("plan step")}
+        result: dict[str, Any] = score(truth, steps_t, profile) if truth else {"finished": False}
+        result["estimator"] = estimator or load_profile(profile).vision_odometry.estimator
+    result["laps"] = laps
     vo = daemon.find("vision odometry")
     stopped = sim.find("sim stopped")
     result["vision_odometry"] = vo[-1] if vo else None
@@ -203,12 +237,23 @@ def main(argv: list[str] | None = None) -> int:
         "--plot", default="out/gps_denied.png", help="PNG of path vs flown (top view); '' for none"
     )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--laps", type=int, default=1, help="fly the square this many times")
+    ap.add_argument("--estimator", choices=("classical", "learned"), help="vision_odometry.estimator")
     ap.add_argument(
         "--logs", default=None, metavar="DIR", help="keep the sim and daemon logs and the truth log here"
     )
     args = ap.parse_args(argv)
     result = asyncio.run(
-        fly(args.speed, args.seed, args.profile, args.scenario, quiet=args.json, logs=args.logs)
+        fly(
+            args.speed,
+            args.seed,
+            args.profile,
+            args.scenario,
+            quiet=args.json,
+            logs=args.logs,
+            laps=args.laps,
+            estimator=args.estimator,
+        )
     )
     if args.plot and result.get("finished"):
         plot(result, args.plot)

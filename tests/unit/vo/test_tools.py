@@ -184,3 +184,17 @@ def test_augment_sliding_start_end(tiny_root: tuple[Path, dict[str, Any]], tmp_p
     assert proc.returncode == 0, proc.stderr
     # 20 frames, windows inside [3, 18): starts 3, 7, 11
     assert [s.indices.tolist() for s in read_index(index)] == [list(range(k, k + 5)) for k in (3, 7, 11)]
+
+
+def test_gps_denied_laps_profile_repeats_the_square(tmp_path: Path) -> None:
+    from flightd.config import load_profile
+
+    from ..tool_loader import load_tool
+
+    tool = load_tool("fly_gps_denied", "_vo_tool_fly_gps_denied")
+    path = tool.laps_profile(tool.PROFILE, 5, str(tmp_path))
+    plan = load_profile(path).control.plan
+    assert sum(s.action == "move" for s in plan) == 20 and plan[-1].action == "land"
+    wps, _, _ = tool.planned_path(path, np.zeros(3))
+    assert len(wps) == 21  # start + 4 corners x 5
+    np.testing.assert_allclose(wps[-1], wps[0], atol=1e-12)  # each lap closes the square
