@@ -234,6 +234,10 @@ def main(argv: list[str] | None = None) -> int:
         from flightd.demo import main as demo_main
 
         return demo_main(argv[1:])
+    if argv and argv[0] == "campaign":
+        from flightd.campaign import main as campaign_main
+
+        return campaign_main(argv[1:])
     ap = OneLineParser(prog="flightd", description=__doc__)
     ap.add_argument("--version", action="version", version=f"flightd {__version__}")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -244,6 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     r.set_defaults(fn=cmd_run)
     sub.add_parser("sim", help="simulated autopilot (flightd sim --help)")
     sub.add_parser("demo", help="the simulated end-to-end mission (flightd demo --help)")
+    sub.add_parser("campaign", help="the mission over randomised scenes (flightd campaign --help)")
     sub.add_parser("replay", help="rerun perception and tracking on a recording (flightd replay --help)")
     sub.add_parser("record", help="recording tools: repair a cut file (flightd record --help)")
     c = sub.add_parser("check", help="validate profiles")
