@@ -158,12 +158,19 @@ class Progress:
 
 def run_local(jobs: Sequence[Job], workers: int, on_done: Callable[[dict[str, Any]], None]) -> None:
     """Fly the jobs in `workers` processes (spawned: no asyncio state crosses a fork)."""
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+    try:
         todo: set[Future[dict[str, Any]]] = {pool.submit(fly, j) for j in jobs}
         while todo:
             finished, todo = wait(todo, return_when=FIRST_COMPLETED)
             for f in finished:
                 on_done(f.result())
+    except BaseException:
+        # interrupted: queued runs must not start (a worker would go on flying them); the running
+        # ones end with the interrupt their process group got, their children with them
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
 
 
 def run_ray(jobs: Sequence[Job], address: str, on_done: Callable[[dict[str, Any]], None]) -> None:

@@ -16,18 +16,18 @@ perception:
   enabled: true
   detector:
     type: blob
+    block:
+      enabled: true                  # each hit's confidence: the target's block outline round it
   depth:
     method: fusion
   tracking:
     max_tracks: 16
-    # Follow the confirmed track nearest the optical axis (where the vehicle is pointed), not the
-    # first one confirmed: the wall has hole-like distractors. (Not the tip's ray: it dips 6 deg below
-    # the axis, towards spots well below a hole that is level with the vehicle.)
-    selection: nearest_aim
-    aim_cam: [0.0, 0.0, 1.0]
-    aim_max_rad: 0.06                # ~3.4 deg: pointed at it, not merely near it; the mission locks the
-                                     # choice when it starts aligning (the hole then moves off the axis)
-    aim_hysteresis_rad: 0.01
+    # Follow the confirmed track whose detections show the target's block round the hole (the
+    # look-alikes on the wall are flat), wherever it is in view, not the one the camera happens to
+    # point at; the mission locks the choice when it starts aligning.
+    selection: identity
+    identity_min_hits: 10
+    identity_min_evidence: 0.1
 operator:
   enabled: true
 control:
@@ -47,6 +47,9 @@ control:
 mission:
   target_lost_timeout_s: 2.0
   acquire_min_s: 3.0                 # hover still: every hole-like spot in view gets confirmed first
+  acquire_timeout_s: 40.0            # then search: one sweep of the heading +-35 deg takes 23 s
+  search_yaw_max_deg: 35.0
+  search_yaw_rate_dps: 6.0
   standoff_m: 1.0
   approach_speed_mps: 0.08
   final_approach_distance_m: 0.06    # the last 6 cm at 1 cm/s, only while aligned within 12 mm

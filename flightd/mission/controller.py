@@ -85,6 +85,8 @@ APPROACH_RECOVERY_FACTOR = 3.0  # in APPROACH the tip may close in at this x the
 APPROACH_RECOVERY_MIN_MPS = 0.03  # ... and at least this fast
 SPEED_GOVERNOR_GAIN_PER_S = 2.0
 RELEASE_TRACK = -1  # lock_track_id: back to the tracker's own selection  # braking acceleration per m/s over the velocity limit
+SEARCH_YAW_KP_PER_S2 = 4.0  # ACQUIRE's heading sweep: heading error to yaw acceleration ...
+SEARCH_YAW_KD_PER_S = 4.0  # ... and rate error to yaw acceleration
 
 
 @dataclass(frozen=True)
@@ -188,6 +190,7 @@ class MissionController:
         self._last_t: float | None = None
         self._last_state = self.core.state
         self._run_start_p: FloatArray | None = None
+        self._search_yaw0: float | None = None  # heading where this ACQUIRE started (its sweep's centre)
         self.last: ControllerOutput | None = None
         self._rig_cache: tuple[float, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] | None = None
 
@@ -311,6 +314,7 @@ class MissionController:
                 contact=contact,
                 manual_rate_mps=manual_rate_mps,
                 commands=tuple(commands),
+                target_why=target_why(target),
             )
         )
         lock: int | None = None
@@ -321,6 +325,8 @@ class MissionController:
             elif e.to_state is MissionState.RECOVER:
                 self._return_to_start(p_w, R_wb, n_b)
             retried |= e.from_state is MissionState.RECOVER and e.to_state is MissionState.ACQUIRE
+            if e.to_state is MissionState.ACQUIRE:
+                self._search_yaw0 = q_yaw(odom.q_wxyz)
         if mo.state is not self._last_state:
             if mo.state not in TARGET_STATES:
                 reset_all([p for n, p in self.policies.items() if n != "hover"])
@@ -360,10 +366,22 @@ class MissionController:
             owned = owned_projector(others, weights, hover.cfg.owned_threshold)
             outputs.append(hover(replace(inp, owned_linear_body=owned)))
         a_star, debug = resolve(outputs, weights, self.resolve_cfg)
+        if mo.state is MissionState.ACQUIRE and self.mission_cfg.search_yaw_max_deg > 0:
+            a_star = a_star.copy()
+            a_star[5] += self._search_yaw_accel(odom, mo)
         sp = self._setpoint(t_s, odom, R_wb, a_star, dt, mo)
         out = ControllerOutput(sp, mo, debug, tuple(outputs), wall_d, align, contact, a_star, lock)
         self.last = out
         return out
+
+    def _search_yaw_accel(self, odom: Odometry, mo: MissionOutput) -> float:
+        """Yaw acceleration (body z, FRD: + clockwise from above) that follows the search sweep."""
+        if self._search_yaw0 is None:
+            self._search_yaw0 = q_yaw(odom.q_wxyz)
+        err = self._search_yaw0 + mo.search_yaw_rad - q_yaw(odom.q_wxyz)
+        err = math.atan2(math.sin(err), math.cos(err))
+        rate_err = mo.search_yaw_rate_radps - float(odom.w_frd_radps[2])
+        return SEARCH_YAW_KP_PER_S2 * err + SEARCH_YAW_KD_PER_S * rate_err
 
     def _return_to_start(self, p_w: FloatArray, R_wb: FloatArray, n_b: FloatArray | None) -> None:
         """RECOVER: the hover anchor goes back, parallel to the wall, to where the run started
@@ -495,6 +513,16 @@ class MissionController:
             "rejected": dict(last.debug.rejected),
             "clamped": list(last.debug.clamped),
         }
+
+
+def target_why(target: TrackEstimate | None) -> str:
+    """Why the tracker follows this target, for the mission's reason (empty when none)."""
+    if target is None or not target.valid or not target.chosen_by:
+        return ""
+    out = f"track {target.track_id}, chosen by {target.chosen_by}"
+    if math.isfinite(target.evidence):
+        out += f": block evidence {target.evidence:.2f} over {target.evidence_hits} detections"
+    return out
 
 
 def _r(x: float) -> float | None:

@@ -8,8 +8,9 @@ States (DESIGN.md "Mission state machine", thesis 4.3 and the task state machine
   IDLE ───── the mission commands nothing
     │ operator engage
     ▼
-  ACQUIRE ── hover still while the tracker confirms a target
-    │ target found, wall within max_distance_m
+  ACQUIRE ── hover still while the tracker confirms a target; with none after acquire_min_s,
+    │         search: sweep the heading +-search_yaw_max_deg about the run's start heading
+    │ target found, wall within max_distance_m (the reason says which and why)
     ▼
   ALIGN ──── visual servo on; the distance reference ramps to the standoff
     │ aligned within align_tolerance_m for align_settle_s, at the standoff
@@ -224,6 +225,17 @@ class MissionConfig:
     acquire_timeout_s: float = param(
         20.0, "s", 1.0, 600.0, "ACQUIRE aborts when no confirmed target appears within this time"
     )
+    search_yaw_max_deg: float = param(
+        0.0,
+        "deg",
+        0.0,
+        90.0,
+        "ACQUIRE without a target after acquire_min_s sweeps the heading this far either side of "
+        "where it started (the camera sees +-34 deg; 0: no search, hover only)",
+    )
+    search_yaw_rate_dps: float = param(
+        6.0, "deg/s", 0.5, 60.0, "heading rate of that sweep (slow: the tracker confirms what it passes)"
+    )
     target_lost_timeout_s: float = param(
         1.0,
         "s",
@@ -384,6 +396,7 @@ class MissionInputs:
     contact: bool = False  # contact switch or force above threshold
     manual_rate_mps: float = 0.0  # operator stick on the distance axis, + away from the wall
     commands: tuple[MissionCommand, ...] = ()
+    target_why: str = ""  # why the tracker follows the target it does (goes into the ALIGN reason)
 
 
 @dataclass(frozen=True, slots=True)
@@ -421,6 +434,8 @@ class MissionOutput:
     retries: int = 0  # retries started in this run (RECOVER -> ACQUIRE)
     gave_up: bool = False  # this run ended with retries_exhausted
     land: bool = False  # gave up with after_retries = land, backed off: the control loop lands
+    search_yaw_rad: float = 0.0  # ACQUIRE's search: heading offset from where ACQUIRE started, + clockwise
+    search_yaw_rate_radps: float = 0.0  # and its rate (feed-forward)
 
     @property
     def approach_speed_mps(self) -> float:
@@ -578,6 +593,7 @@ class MissionCore:
             )
 
         waiting, mode, rate, paused = self._progress(t, dt, inp)
+        search, search_rate = self._search(t) if self.state is S.ACQUIRE else (0.0, 0.0)
         hold_elapsed = t - self._entered_t if self.state is S.HOLD else 0.0
         return MissionOutput(
             t_s=t,
@@ -600,7 +616,26 @@ class MissionCore:
             retries=self.retries,
             gave_up=self.gave_up,
             land=self.gave_up and self.state is S.ABORT and self.cfg.after_retries == "land",
+            search_yaw_rad=search,
+            search_yaw_rate_radps=search_rate,
         )
+
+    def _search(self, t: float) -> tuple[float, float]:
+        """ACQUIRE's sweep: a triangle wave of the heading offset, 0 -> +A -> -A -> +A ..., from
+        acquire_min_s on (before that the view settles so what is in it gets confirmed first)."""
+        c = self.cfg
+        amp = math.radians(c.search_yaw_max_deg)
+        rate = math.radians(c.search_yaw_rate_dps)
+        tau = t - self._entered_t - c.acquire_min_s
+        if amp <= 0.0 or tau <= 0.0:
+            return 0.0, 0.0
+        quarter = amp / rate  # 0 -> A takes a quarter period
+        ph = (tau / quarter) % 4.0  # 0..1 up to +A, 1..3 down to -A, 3..4 back up to 0
+        if ph < 1.0:
+            return amp * ph, rate
+        if ph < 3.0:
+            return amp * (2.0 - ph), -rate
+        return amp * (ph - 4.0), rate
 
     # --- commands -------------------------------------------------------------------------------------
 
@@ -673,7 +708,10 @@ class MissionCore:
             if t - self._entered_t < c.acquire_min_s:
                 return f"targets settling ({c.acquire_min_s:g} s)", DistanceMode.OFF, 0.0, False
             if self._usable(inp) and d <= c.max_distance_m:
-                self._go(t, S.ALIGN, f"target found at {d:.2f} m")
+                why = f" ({inp.target_why})" if inp.target_why else ""
+                looked = t - self._entered_t - c.acquire_min_s
+                after = f" after searching {looked:.1f} s" if c.search_yaw_max_deg > 0 and looked > 0 else ""
+                self._go(t, S.ALIGN, f"target found at {d:.2f} m{after}{why}")
                 self.distance_ref_m = self._clamp_ref(d)  # start the ramp where the tip is: no jump
                 return "", DistanceMode.OFF, 0.0, False
             if t - self._entered_t >= c.acquire_timeout_s:
@@ -681,6 +719,8 @@ class MissionCore:
                 return "", DistanceMode.OFF, 0.0, False
             if self._usable(inp):
                 return f"wall closer than {c.max_distance_m:g} m (is {d:.2f} m)", DistanceMode.OFF, 0.0, False
+            if c.search_yaw_max_deg > 0:
+                return "a confirmed target (searching)", DistanceMode.OFF, 0.0, False
             return "a confirmed target", DistanceMode.OFF, 0.0, False
 
         if st in MANUAL_STATES and self.manual:

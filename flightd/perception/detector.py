@@ -29,7 +29,7 @@ from __future__ import annotations
 import collections
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
@@ -39,6 +39,7 @@ from flightd.msgs import Detection2D, Detections
 from flightd.perception.blob import BlobConfig, BlobDetector
 from flightd.perception.yolo import YoloConfig, YoloDetector
 from flightd.schema import ConfigError, param, section
+from flightd.tracking.identity import BlockEvidenceConfig, block_evidence
 
 log = get_logger("flightd.perception.detector")
 
@@ -75,13 +76,23 @@ class DetectorConfig:
     type: str = param("blob", doc="which detector runs", choices=tuple(DETECTOR_TYPES))
     blob: BlobConfig = section(BlobConfig, "OpenCV SimpleBlobDetector (thesis Table A.1)")
     onnx: YoloConfig = section(YoloConfig, "ONNX YOLOv8 / YOLO11 detect export through onnxruntime")
+    block: BlockEvidenceConfig = section(
+        BlockEvidenceConfig, "each hit's confidence: evidence of the target's block round it"
+    )
 
 
 class MeteredDetector:
     """Wraps a DetectorCore: stamps frames, times them, counts frames / empty / bad / errors."""
 
-    def __init__(self, core: DetectorCore, *, timer: Callable[[], float] = time.perf_counter) -> None:
+    def __init__(
+        self,
+        core: DetectorCore,
+        *,
+        timer: Callable[[], float] = time.perf_counter,
+        block: BlockEvidenceConfig | None = None,
+    ) -> None:
         self.core = core
+        self.block = block if block is not None and block.enabled else None
         self.name = core.name
         self._timer = timer
         self.frames = 0  # every call to detect()
@@ -102,6 +113,12 @@ class MeteredDetector:
         core = self.core
         try:
             items = core.find(image)
+            if self.block is not None and items:
+                cfg = self.block
+                items = tuple(
+                    replace(d, confidence=block_evidence(image, d.u_px, d.v_px, d.size_px, cfg))
+                    for d in items
+                )
         except ValueError as e:
             self.bad_frames += 1
             self.last_error = f"bad image: {e}"
@@ -168,4 +185,4 @@ def make_detector(
 ) -> MeteredDetector:
     """The profile's detector, ready to run; raises ConfigError / ModelError if it cannot be built."""
     build = DETECTOR_TYPES[config.type]
-    return MeteredDetector(build(config), timer=timer)
+    return MeteredDetector(build(config), timer=timer, block=config.block)

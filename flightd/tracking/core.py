@@ -75,7 +75,10 @@ track on every prediction, of the others with every camera frame (with or withou
 
 Selection. Tracks carry stable ids (1, 2, ...). The followed target is the operator's choice
 (`select(track_id)`) while that track lives, else the first confirmed live track (or, with
-`nearest_aim`, the one nearest the aim). The choice is made when tracks, choices or (with every
+`nearest_aim`, the one nearest the aim; with `identity`, the one whose detections carry the most
+evidence of the target's block round the hole, flightd.tracking.identity, averaged over its hits,
+above `identity_min_evidence` after `identity_min_hits`: what it is, not where the camera points).
+The choice is made when tracks, choices or (with every
 frame) the view change, not per prediction. The estimate's state goes NEVER_SEEN -> FOUND ->
 RECENTLY_LOST (ArduPilot precland's TargetState).
 
@@ -228,7 +231,16 @@ class TrackerConfig:
         "first_confirmed",
         doc="which confirmed track to follow without an operator choice: the first confirmed, or the "
         "one nearest the aim direction (with aim_hysteresis_rad): what the vehicle is pointed at",
-        choices=("first_confirmed", "nearest_aim"),
+        choices=("first_confirmed", "nearest_aim", "identity"),
+    )
+    identity_min_hits: int = param(
+        10, "", 1, 10000, "identity: detections a track needs before its evidence counts"
+    )
+    identity_min_evidence: float = param(
+        0.3, "", 0.0, 1.0, "identity: mean detection evidence (confidence) a track needs to be followed"
+    )
+    identity_hysteresis: float = param(
+        0.15, "", 0.0, 1.0, "identity: another track's evidence must exceed the followed one's by this"
     )
     aim_cam: tuple[float, float, float] = param(
         (0.0, 0.0, 1.0), "", -1.0, 1.0, "nearest_aim: aim direction in the camera frame (e.g. the tip's ray)"
@@ -289,6 +301,9 @@ class TrackEstimate:
     in_fov: bool
     hits: int
     last_hit_t_s: float
+    evidence: float = math.nan  # mean detection confidence over the hits that updated it (NaN: none)
+    evidence_hits: int = 0
+    chosen_by: str = ""  # why it is followed: selected, lock, identity, aim, first (on the followed track)
 
 
 @dataclass(frozen=True, slots=True)
@@ -617,8 +632,8 @@ class _Track:
     """One target (mutable, private): its estimate in the tracker's world frame and bookkeeping."""
 
     __slots__ = (
-        "born_t_s", "confirmed_t_s", "hits", "last_hit_t_s", "last_in_fov_t_s", "last_update_t_s", "p",
-        "track_id", "updater", "var",
+        "born_t_s", "confirmed_t_s", "ev_n", "ev_sum", "hits", "last_hit_t_s", "last_in_fov_t_s",
+        "last_update_t_s", "p", "track_id", "updater", "var",
     )  # fmt: skip
 
     def __init__(self, track_id: int, t_s: float, p_world_m: Vec3, var_m2: float, updater: _Update) -> None:
@@ -632,6 +647,12 @@ class _Track:
         self.last_update_t_s = t_s
         self.last_in_fov_t_s = t_s
         self.confirmed_t_s: float | None = None
+        self.ev_sum = 0.0  # detection confidences of the hits that updated it
+        self.ev_n = 0
+
+    @property
+    def evidence(self) -> float:
+        return self.ev_sum / self.ev_n if self.ev_n else math.nan
 
 
 # --- initialisation candidates ------------------------------------------------------------------------
@@ -774,7 +795,8 @@ class TargetTracker:
         self._next_expiry_t_s = math.inf  # earliest confirm timeout among the tracks
         self._operator_id: int | None = None
         self._lock_p_world: Vec3 | None = None  # where a dropped chosen track was (re-acquire)
-        self._auto_id: int | None = None  # nearest_aim's sticky choice
+        self._auto_id: int | None = None  # nearest_aim's and identity's sticky choice
+        self._chosen_by = ""
         self._sel: _Track | None = None  # the followed track, decided when tracks or choices change
         self._sel_dirty = False  # a track was born, confirmed or dropped since the last decision
         self._aimed = cfg.selection == "nearest_aim"  # the view decides: every frame
@@ -886,7 +908,7 @@ class TargetTracker:
         if not math.isfinite(t_c) or not self._accept_T(T):
             n["rejected_frames"] += 1
             return 0
-        p_cam = self._usable_points(points)
+        p_cam, conf = self._usable_points(points)
         pose = self._poses.at(t_c)
         confirmed = 0
         if p_cam and pose is None:
@@ -906,7 +928,7 @@ class TargetTracker:
             ]
             range_m = [math.sqrt(x * x + y * y + z * z) for x, y, z in p_cam]
             confirmed_before = n["confirming_points"]
-            in_gate = self._associate(t_c, o, p_w, range_m)
+            in_gate = self._associate(t_c, o, p_w, range_m, conf)
             self._add_candidates(t_c, [p for p, g in zip(p_w, in_gate, strict=True) if not g])
             self._initialise(t_c, o)
             confirmed = n["confirming_points"] - confirmed_before
@@ -1025,10 +1047,12 @@ class TargetTracker:
         )
         return r, t_wc
 
-    def _usable_points(self, points: tuple[Any, ...]) -> list[Vec3]:
+    def _usable_points(self, points: tuple[Any, ...]) -> tuple[list[Vec3], list[float]]:
+        """The usable points and their detection confidences (NaN where unreadable)."""
         n = self._n
         n["points"] += len(points)
         out: list[Vec3] = []
+        conf: list[float] = []
         for tp in points:  # a handful per frame
             try:
                 x, y, z = map(float, tp.p_cam_m)  # ValueError unless three numbers
@@ -1045,7 +1069,12 @@ class TargetTracker:
                 n["invalid_points"] += 1
             else:
                 out.append((x, y, z))
-        return out
+                try:
+                    c = float(tp.confidence)
+                except (TypeError, ValueError, AttributeError):
+                    c = math.nan
+                conf.append(c if 0.0 <= c <= 1.0 else math.nan)
+        return out, conf
 
     def _sigma_m(self, range_m: float) -> float:
         return self.cfg.meas_sigma_m + self.cfg.meas_sigma_per_m * range_m  # sigma(d) = s0 + k d
@@ -1066,7 +1095,14 @@ class TargetTracker:
         )
         return cfg.mahalanobis_sigma * math.sqrt(s)
 
-    def _associate(self, t_c: float, cam_world: Vec3, p_w: list[Vec3], range_m: list[float]) -> list[bool]:
+    def _associate(
+        self,
+        t_c: float,
+        cam_world: Vec3,
+        p_w: list[Vec3],
+        range_m: list[float],
+        conf: list[float] | None = None,
+    ) -> list[bool]:
         """Gate every detection against every track, give each track its closest; True = in some gate."""
         in_gate = [False] * len(p_w)
         if not self._tracks:
@@ -1095,6 +1131,12 @@ class TargetTracker:
             taken_track.add(tr.track_id)
             taken_det.add(j)
             self._confirm(tr, t_c, p_w[j], self._sigma_m(range_m[j]) ** 2)
+            c = conf[j] if conf is not None else math.nan
+            if math.isfinite(c):
+                tr.ev_sum += c
+                tr.ev_n += 1
+                if self.cfg.selection == "identity":
+                    self._sel_dirty = True
         self._n["confirming_points"] += len(taken_det)
         self._n["extra_points"] += sum(in_gate) - len(taken_det)
         if taken_det:
@@ -1274,7 +1316,15 @@ class TargetTracker:
         self._sel_dirty = False
 
     def _choose(self) -> _Track | None:
+        tr = self._choose_track()
+        if tr is None:
+            self._chosen_by = ""
+        return tr
+
+    def _choose_track(self) -> _Track | None:
         if self._operator_id is not None and self._operator_id in self._tracks:
+            # selected by the operator or the mission's lock (select()); "lock": taken up again
+            self._chosen_by = "lock" if self._chosen_by == "lock" else "selected"
             return self._tracks[self._operator_id]
         if self._lock_p_world is not None:
             lock = self._lock_p_world
@@ -1286,11 +1336,14 @@ class TargetTracker:
             if near:
                 tr = min(near, key=lambda t: math.dist(t.p, lock))
                 self._operator_id, self._lock_p_world = tr.track_id, None
+                self._chosen_by = "lock"
                 return tr
             return None  # keep waiting for the chosen target rather than take another
         confirmed = [tr for tr in self._tracks.values() if tr.confirmed_t_s is not None]
         if not confirmed:
             return None
+        if self.cfg.selection == "identity":
+            return self._choose_identity(confirmed)
         if self.cfg.selection == "nearest_aim":
             auto = self._tracks.get(self._auto_id) if self._auto_id is not None else None
             if auto is not None and auto.confirmed_t_s is None:
@@ -1318,13 +1371,38 @@ class TargetTracker:
                 if auto is not None and off.get(auto.track_id, math.inf) > self.cfg.aim_max_rad:
                     auto = None
                 # Hysteresis: the current choice keeps the target unless another is clearly nearer.
+                self._chosen_by = "aim"
                 if auto is None or off[best.track_id] < off[auto.track_id] - self.cfg.aim_hysteresis_rad:
                     self._auto_id = best.track_id
                     return best
                 return auto
             if auto is not None:
+                self._chosen_by = "aim"
                 return auto
+        self._chosen_by = "first"
         return min(confirmed, key=lambda tr: (tr.confirmed_t_s, tr.track_id))
+
+    def _choose_identity(self, confirmed: list[_Track]) -> _Track | None:
+        """The confirmed track with the most evidence of being the target, if it has enough; the
+        followed one keeps it unless another has clearly more (hysteresis)."""
+        cfg = self.cfg
+        ok = [
+            tr
+            for tr in confirmed
+            if tr.ev_n >= cfg.identity_min_hits and tr.evidence >= cfg.identity_min_evidence
+        ]
+        auto = self._tracks.get(self._auto_id) if self._auto_id is not None else None
+        if auto not in ok:
+            auto = None
+        if not ok:
+            self._auto_id = None
+            return None
+        best = max(ok, key=lambda tr: (tr.evidence, -tr.track_id))
+        if auto is None or best.evidence > auto.evidence + cfg.identity_hysteresis:
+            auto = best
+        self._auto_id = auto.track_id
+        self._chosen_by = "identity"
+        return auto
 
     def _state(self, sel: _Track | None) -> TargetState:
         if sel is not None and sel.confirmed_t_s is not None:
@@ -1388,6 +1466,9 @@ class TargetTracker:
             in_fov,
             tr.hits,
             tr.last_hit_t_s,
+            tr.evidence,
+            tr.ev_n,
+            self._chosen_by if sel is tr else "",
         )
 
     def _invalid(self, t_s: float) -> TrackEstimate:
