@@ -35,6 +35,7 @@ from flightd.demo import DEFAULT_PROFILE, DEFAULT_SCENARIO
 from flightd.sim import scenegen
 
 RESULTS = "results.jsonl"
+START_TRIES = 3  # a run whose simulator or daemon would not start is started this often at most
 N_BINS = 3
 # What a campaign line keeps of a demo result (the truth log is a temporary file of the worker).
 KEEP = (
@@ -52,6 +53,7 @@ KEEP = (
     "tracker_error_cm",
     "wall_s",
     "sim_report",
+    "target_choice",
 )
 
 
@@ -73,6 +75,7 @@ def fly(job: Job) -> dict[str, Any]:
     """Fly one job (in a worker process): the campaign line of its result. Never raises for a failed
     run: a simulator or daemon that would not start is a failure with its reason."""
     from flightd.demo import ChildFailed, one_run
+    from flightd.link.transport import LinkBindError
 
     path = job.scenario_path
     tmp: str | None = None
@@ -82,20 +85,32 @@ def fly(job: Job) -> dict[str, Any]:
             f.write(job.scenario_yaml)
         path = tmp
     t0 = time.monotonic()
+    retries = 0
     try:
-        res = asyncio.run(
-            one_run(job.seed, job.speed, path, job.profile, True, job.overrides, lockstep=job.lockstep)
-        )
-    except ChildFailed as e:
-        res = {"success": False, "reason": str(e), "outcome": "failed"}
-    except Exception as e:  # a harness failure is a failed run, reported, not a dead campaign
-        res = {"success": False, "reason": f"{type(e).__name__}: {e}", "outcome": "failed"}
+        while True:
+            try:
+                res = asyncio.run(
+                    one_run(
+                        job.seed, job.speed, path, job.profile, True, job.overrides, lockstep=job.lockstep
+                    )
+                )
+            except (ChildFailed, LinkBindError) as e:
+                # nothing flew (a child refused to start, or a port picked as free was taken by a
+                # flight beside this one): start it again, it says nothing about the mission
+                res = {"success": False, "reason": f"{type(e).__name__}: {e}", "outcome": "did_not_start"}
+                if retries + 1 < START_TRIES:
+                    retries += 1
+                    continue
+            except Exception as e:  # a harness failure is a failed run, reported, not a dead campaign
+                res = {"success": False, "reason": f"{type(e).__name__}: {e}", "outcome": "failed"}
+            break
     finally:
         if tmp is not None:
             Path(tmp).unlink(missing_ok=True)
     line = {"seed": job.seed, "scenario": job.scenario_path, "factors": job.factors}
     line.update({k: res[k] for k in KEEP if k in res})
     line.setdefault("wall_s", round(time.monotonic() - t0, 1))
+    line["start_retries"] = retries
     line["lockstep"] = job.lockstep
     return line
 
@@ -243,13 +258,21 @@ def by_factor(
     return out
 
 
+def flown(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The runs that flew: one whose simulator or daemon never started says nothing of the mission."""
+    return [r for r in results if r.get("outcome") != "did_not_start"]
+
+
 def summary_text(results: Sequence[dict[str, Any]], table: dict[str, list[dict[str, Any]]]) -> str:
+    idle = len(results) - len(flown(results))
+    results = flown(results)
     ok = [r for r in results if r.get("success")]
     errs = [float(r["ee_error_mm"]) for r in ok if r.get("ee_error_mm") is not None]
     lines = [
         f"success {len(ok)}/{len(results)}"
         + (f" ({100 * len(ok) / len(results):.0f} %)" if results else "")
-        + (f"; tip error median {statistics.median(errs):.2f} mm, p95 {p95(errs):.2f} mm" if errs else ""),
+        + (f"; tip error median {statistics.median(errs):.2f} mm, p95 {p95(errs):.2f} mm" if errs else "")
+        + (f"; {idle} more did not start ({START_TRIES} tries each), not counted" if idle else ""),
         "",
         f"{'factor':<22} " + " ".join(f"{'bin ' + str(k + 1):>22}" for k in range(N_BINS)),
     ]
@@ -402,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\nflightd campaign: interrupted; rerun to resume ({len(results)} done)", file=sys.stderr)
             return 130
     results.sort(key=lambda r: r["seed"])
-    table = by_factor(results, scenegen.factor_ranges())
+    table = by_factor(flown(results), scenegen.factor_ranges())
     print(summary_text(results, table))
     print()
     print(failures_text(results, args.lockstep))

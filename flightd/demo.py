@@ -281,7 +281,8 @@ def evaluate(truth: list[dict[str, Any]], mission: list[dict[str, Any]]) -> dict
     success: the tip sat in the hole, touching, for >= CONTACT_HOLD_S without a break (truth);
     ee_error_mm: median true tip-to-hole-centre distance in the wall plane over that hold;
     time_to_contact_s: from the mission's ACQUIRE to its first CONTACT; aborts: transitions to ABORT;
-    retries: automatic retries (RECOVER -> ACQUIRE); gave_up: the last retry failed too; outcome:
+    retries: automatic retries (RECOVER -> ACQUIRE); gave_up: the last retry failed too;
+    target_choice(s): the reason of the (each) ALIGN transition: which target, chosen how; outcome:
     success, gave_up_landed, gave_up_holding, aborted or failed;
     tracker_error_cm: mean |estimate - truth| of the target in the body frame over the mission, from
     the LANDING_TARGET messages the daemon sent (the simulator pairs each with the true target).
@@ -300,6 +301,9 @@ def evaluate(truth: list[dict[str, Any]], mission: list[dict[str, Any]]) -> dict
     )
     gave_up = [e for e in mission if _gave_up(e)]
     out["gave_up"] = bool(gave_up)
+    # which target each attempt aligned on, and why (the tracker's reason, in the ALIGN transition)
+    out["target_choices"] = [str(e.get("reason", "")) for e in mission if e.get("state") == "align"]
+    out["target_choice"] = out["target_choices"][0] if out["target_choices"] else None
     # longest unbroken stretch of the tip seated in the hole
     best: list[dict[str, Any]] = []
     run: list[dict[str, Any]] = []

@@ -78,8 +78,8 @@ def test_the_factor_table_bins_each_factor_and_shows_where_it_fails() -> None:
     rows = table["|target_bearing_deg|"]
     assert [(r["ok"], r["runs"]) for r in rows] == [(3, 3), (0, 1), (0, 3)]  # 31 deg: into the last bin
     assert rows[0]["p95_mm"] == 2.0 and rows[2]["rate"] == 0.0
-    text = campaign.summary_text(res, table)
-    assert "success 3/7" in text and "|target_bearing_deg|" in text
+    text = campaign.summary_text([*res, {"seed": 99, "success": False, "outcome": "did_not_start"}], table)
+    assert "success 3/7" in text and "|target_bearing_deg|" in text and "1 more did not start" in text
 
 
 def test_p95_is_the_nearest_rank() -> None:
@@ -144,3 +144,32 @@ def test_a_worker_on_another_machine_writes_the_scenario_it_was_sent(
     Path(seen["path"]).unlink()
     assert kept == ["name: x\n"]  # the worker's own copy, removed after the run
     assert line["success"] and line["seed"] == 3 and "truth_log" not in line and line["lockstep"]
+
+
+def test_a_run_that_could_not_start_is_tried_again_not_scored_as_a_mission_failure(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Two flights side by side can race for a free port (LinkBindError): nothing flew, so the
+    campaign starts that run again (up to START_TRIES) instead of counting a failed mission."""
+    import flightd.demo
+
+    tries: list[int] = []
+
+    async def one_run(seed: int, *a: Any, **kw: Any) -> dict[str, Any]:
+        tries.append(seed)
+        if len(tries) < 2:
+            raise flightd.demo.ChildFailed("simulator did not start: address already in use")
+        return {"success": True, "ee_error_mm": 1.0}
+
+    monkeypatch.setattr(flightd.demo, "one_run", one_run)
+    job = Job(5, __file__, "", {}, "p", 1.0, True)
+    line = campaign.fly(job)
+    assert line["success"] and tries == [5, 5] and line["start_retries"] == 1
+
+    async def never(seed: int, *a: Any, **kw: Any) -> dict[str, Any]:
+        raise flightd.demo.ChildFailed("daemon did not start")
+
+    monkeypatch.setattr(flightd.demo, "one_run", never)
+    line = campaign.fly(job)
+    assert not line["success"] and line["outcome"] == "did_not_start"
+    assert line["start_retries"] == campaign.START_TRIES - 1

@@ -77,3 +77,18 @@ def test_retries_are_counted_and_a_give_up_says_whether_it_landed() -> None:
     # a retry that then seats the tip is a success, with its retry counted
     ok = evaluate(rows(12.0, 23.0), [*retried[:4], *MISSION[1:]])
     assert ok["success"] and ok["outcome"] == "success" and ok["retries"] == 1 and not ok["gave_up"]
+
+
+def test_the_result_says_which_target_the_mission_chose_and_why() -> None:
+    why = "target found at 1.57 m (track 18, chosen by identity: block evidence 0.80 over 91 detections)"
+    mission = [
+        {"state": "acquire", "t_s": 7.0, "reason": "operator engage (plan)"},
+        {"state": "align", "t_s": 10.0, "reason": why},
+        {"state": "recover", "t_s": 20.0, "reason": "target_lost"},
+        {"state": "acquire", "t_s": 21.0, "reason": "retry 1/3"},
+        {"state": "align", "t_s": 25.0, "reason": "target found at 1.50 m (track 19, chosen by lock)"},
+    ]
+    out = evaluate([], mission)
+    assert out["target_choice"] == why
+    assert out["target_choices"] == [why, "target found at 1.50 m (track 19, chosen by lock)"]
+    assert evaluate([], mission[:1])["target_choice"] is None
