@@ -206,6 +206,7 @@ class ControlCore:
         self._mission_cmds: list[MissionCommand] = []
         self._mission_running = False  # a mission plan step is being flown (ACTIVE)
         self._mission_suspended = False  # held on stale odometry; the mission waits in RECOVER
+        self._plan_suspended = False  # held on stale odometry in a plan step; the plan waits
         self._fresh_since: float | None = None  # odometry fresh again since (while suspended)
         self.manual_rate_mps = 0.0
         self._last_mission_out: ControllerOutput | None = None
@@ -286,6 +287,10 @@ class ControlCore:
         if self._last_odom is not None and not self._reanchor_on_fresh:
             self.hold_p = self._last_odom.p_ned_m
         self._reanchor_on_fresh = True
+        if reason == ODOMETRY_STALE_REASON and self.mode is ControlMode.ACTIVE and not self._mission_running:
+            step = self.runner.current_step if self.runner is not None else None
+            self._plan_suspended = step is not None and step.action not in ("land", "mission")
+            self._fresh_since = None
         return self._set(ControlMode.HOLD, reason)
 
     def _pd(
@@ -412,6 +417,12 @@ class ControlCore:
                 self.mission.abort(t_s, self.reason, link_ok, fresh is not None)
                 self._mission_running = self._mission_suspended = False
                 changed = True
+        elif self._plan_may_resume(link_ok):
+            # The same transient loss in a plan step (a takeoff, a move): once odometry is back the
+            # step restarts from where the vehicle is and flies on to its own goal.
+            changed |= self._resume_plan(t_s, fresh, link_ok, offboard and armed)
+        else:
+            self._plan_suspended = False
         climbing = False  # the autopilot flies its own takeoff: no setpoint may interrupt it
         if self.mode is ControlMode.ACTIVE and fresh is not None and self.cfg.takeoff_by_autopilot:
             climbing, failed = self._autopilot_takeoff(t_s, fresh, vehicle, requests)
@@ -618,6 +629,33 @@ class ControlCore:
         self._mission_suspended, self._fresh_since = False, None
         state = self.mission.core.state.value
         return self._set(ControlMode.ACTIVE, f"odometry back for {back_s:.1f} s: mission resumes ({state})")
+
+    def _plan_may_resume(self, link_ok: bool) -> bool:
+        """A loss hold for stale odometry taken in a plan step (not the mission's, not land) waits to
+        resume; the link lost while waiting, or any other reason for the hold, makes it final."""
+        if self.cfg.resume_after_loss_s <= 0.0 or self.mode is not ControlMode.HOLD or self._mission_running:
+            return False
+        if not self._plan_suspended or self.reason != ODOMETRY_STALE_REASON or self.runner is None:
+            return False
+        if not link_ok:
+            self._plan_suspended = False
+            return False
+        return True
+
+    def _resume_plan(self, t_s: float, fresh: Odometry | None, link_ok: bool, flying: bool) -> bool:
+        if fresh is None or not link_ok or not flying or self._reanchor_on_fresh:
+            self._fresh_since = None
+            return False
+        if self._fresh_since is None:
+            self._fresh_since = t_s
+        back_s = t_s - self._fresh_since
+        if back_s < self.cfg.resume_after_loss_s:
+            return False
+        assert self.runner is not None
+        self._plan_suspended, self._fresh_since = False, None
+        self.runner.restart_from(fresh.p_ned_m)
+        step = self.runner.steps[self.runner.index].name
+        return self._set(ControlMode.ACTIVE, f"odometry back for {back_s:.1f} s: plan resumes ({step})")
 
     def _autopilot_landing(self, vehicle: VehicleStatus | None) -> bool:
         """DONE by a land that the autopilot has taken (it left offboard), or that is over (on the

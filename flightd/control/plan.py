@@ -60,6 +60,10 @@ class PlanRunner:
         self._step_t0: float | None = None
         self._mission_done = False
 
+    @property
+    def current_step(self) -> PlanStep | None:
+        return self.steps[self.index] if self.index < len(self.steps) else None
+
     def finish_mission_step(self, p_ned_m: Vec3) -> None:
         """The mission reports DONE: the plan goes on from where the vehicle is."""
         self.ref_p = p_ned_m

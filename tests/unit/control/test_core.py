@@ -115,8 +115,9 @@ def test_requests_are_retried_at_the_retry_period():
     assert all(b - a >= 0.999 for a, b in itertools.pairwise(arm_times))
 
 
-def test_stale_odometry_commands_blind_hold_and_stays_until_engage():
-    core, ap = ControlCore(cfg(), [PlanStep("hold", duration_s=100.0)]), FakeAutopilot()
+def test_stale_odometry_commands_blind_hold_and_without_auto_resume_stays_until_engage():
+    core = ControlCore(cfg(resume_after_loss_s=0.0), [PlanStep("hold", duration_s=100.0)])
+    ap = FakeAutopilot()
     drive(core, ap, 0.0, 2.0)
     assert core.mode is ControlMode.ACTIVE
     # When odometry stops arriving
@@ -130,6 +131,18 @@ def test_stale_odometry_commands_blind_hold_and_stays_until_engage():
     # Until the operator engages
     drive(core, ap, 4.0, 6.0, commands={4.0: OperatorCommand(4.0, OperatorCommandKind.ENGAGE)})
     assert core.mode is ControlMode.ACTIVE
+
+
+def test_stale_odometry_that_came_back_resumes_the_plan_after_the_resume_delay():
+    core, ap = ControlCore(cfg(), [PlanStep("hold", duration_s=100.0)]), FakeAutopilot()
+    drive(core, ap, 0.0, 2.0)
+    drive(core, ap, 2.0, 2.5, odom_fn=lambda t: None)
+    assert core.mode is ControlMode.HOLD and core.reason == "odometry stale"
+    # When odometry comes back it holds position for resume_after_loss_s, then the plan goes on
+    res = drive(core, ap, 2.5, 4.5)
+    t_active = next(r.state.t_s for r in res if r.state.mode is ControlMode.ACTIVE)
+    assert 2.5 + core.cfg.resume_after_loss_s - 1e-9 <= t_active < 2.5 + core.cfg.resume_after_loss_s + 0.1
+    assert all(r.state.mode is ControlMode.HOLD for r in res if r.state.t_s < t_active)
 
 
 def test_link_loss_holds():

@@ -204,3 +204,59 @@ def test_only_stale_odometry_resumes_by_itself_and_retries_stay_bounded(segments
                 assert all(math.isfinite(v) for v in (*r.setpoint.p_ned_m, *r.setpoint.v_ned_mps))
             if r.mission is not None:
                 assert r.mission.mission.retries <= retries
+
+
+def takeoff_mission_core(**cfg_kw) -> tuple[ControlCore, FakeAutopilot]:
+    """The demo's plan (takeoff, mission, land) climbing from the ground: at t = 1.5 s the vehicle
+    (following its reference exactly) is half-way up the takeoff step."""
+    mission = MissionController(MissionConfig(), PoliciesConfig(), RigExtrinsics(), LIMITS)
+    plan = [PlanStep("takeoff", altitude_m=1.5, speed_mps=1.0), PlanStep("mission"), PlanStep("land")]
+    core = ControlCore(cfg(ref_accel_mps2=3.0, **cfg_kw), plan, mission)
+    ap = FakeAutopilot()
+    ground = (0.0, 0.0, 0.0)
+    drive(core, ap, 0.0, 1.5, odom_fn=lambda t: odom(t, p=core.runner.ref_p if core.runner else ground))
+    assert core.mode is ControlMode.ACTIVE and core.runner is not None and core.runner.index == 0
+    assert -1.5 < core.runner.ref_p[2] < -0.2
+    return core, ap
+
+
+def test_stale_odometry_in_a_takeoff_step_resumes_the_takeoff_once_odometry_is_back():
+    # Given the plan climbing through its takeoff step
+    core, ap = takeoff_mission_core()
+    assert core.runner is not None
+    where = core.runner.ref_p
+    # When odometry stops for 0.5 s (a starved machine), the core holds where the vehicle was
+    drive(core, ap, 1.5, 2.0, odom_fn=no_odometry)
+    assert core.mode is ControlMode.HOLD and core.reason == "odometry stale"
+    # Then with odometry back for resume_after_loss_s, the plan resumes from where the vehicle is
+    res = drive(
+        core,
+        ap,
+        2.0,
+        6.0,
+        odom_fn=lambda t: odom(t, p=core.runner.ref_p if core.mode is ControlMode.ACTIVE else where),
+    )
+    resumed = next(r for r in res if r.state.mode is ControlMode.ACTIVE)
+    assert resumed.state.t_s >= 2.0 + core.cfg.resume_after_loss_s - 1e-9
+    assert "plan resumes (takeoff 1.5m)" in resumed.state.reason
+    # and the takeoff ends at its own goal, 1.5 m above the ground, and hands over to the mission
+    assert any(r.mission is not None for r in res)
+    assert core.runner.index == 1 and math.isclose(core.runner.ref_p[2], -1.5, abs_tol=1e-6)
+    # nothing streamed during the wait is a move: the hold is the last fresh pose
+    waiting = [r for r in res if r.state.mode is ControlMode.HOLD]
+    assert waiting and all(r.setpoint is not None and r.setpoint.p_ned_m == where for r in waiting)
+
+
+def test_a_plan_step_hold_stays_final_when_the_link_drops_during_the_wait():
+    core, ap = takeoff_mission_core()
+    drive(core, ap, 1.5, 2.0, odom_fn=no_odometry)
+    drive(core, ap, 2.0, 2.3, link_ok=False)
+    res = drive(core, ap, 2.3, 5.0)
+    assert all(r.state.mode is ControlMode.HOLD for r in res)
+
+
+def test_without_auto_resume_a_plan_step_hold_stays_final():
+    core, ap = takeoff_mission_core(resume_after_loss_s=0.0)
+    drive(core, ap, 1.5, 2.0, odom_fn=no_odometry)
+    res = drive(core, ap, 2.0, 5.0)
+    assert all(r.state.mode is ControlMode.HOLD for r in res)

@@ -42,7 +42,7 @@ def hover_core(plan: list[PlanStep] | None = None, **kw) -> tuple[ControlCore, F
 
 def test_stale_odometry_holds_at_the_last_fresh_pose_not_the_engage_pose():
     # Given a vehicle engaged on the ground and now hovering at 1.5 m
-    core, ap = hover_core()
+    core, ap = hover_core(resume_after_loss_s=0.0)  # hold until engage: no auto-resume
     # When odometry stops for 2 s (the autopilot froze)
     drive(core, ap, 3.0, 5.0, odom_fn=lambda t: None)
     assert core.mode is ControlMode.HOLD
@@ -55,7 +55,7 @@ def test_stale_odometry_holds_at_the_last_fresh_pose_not_the_engage_pose():
 
 
 def test_after_a_loss_the_hold_re_anchors_where_the_vehicle_is_when_odometry_returns():
-    core, ap = hover_core()
+    core, ap = hover_core(resume_after_loss_s=0.0)  # hold until engage: no auto-resume
     drive(core, ap, 3.0, 4.0, odom_fn=lambda t: None)
     # When odometry returns 0.4 m higher (the vehicle drifted while nothing was heard)
     back = (0.1, 0.0, -1.9)
@@ -65,6 +65,26 @@ def test_after_a_loss_the_hold_re_anchors_where_the_vehicle_is_when_odometry_ret
     assert all(math.dist(r.setpoint.a_ned_mps2, (0.0, 0.0, 0.0)) < 1e-9 for r in res[5:])
     # and it stays holding until an engage
     assert core.mode is ControlMode.HOLD
+
+
+def test_an_automatic_resume_after_a_loss_starts_from_where_the_vehicle_is():
+    plan = [PlanStep("hold", duration_s=2.0), PlanStep("move", offset_ned_m=(1.0, 0.0, 0.0))]
+    core, ap = hover_core(plan)
+    drive(core, ap, 3.0, 3.5, odom_fn=lambda t: None)
+    # When odometry returns 0.4 m higher and stays fresh past the resume delay
+    back = (0.1, 0.0, -1.9)
+
+    def follows(t):  # the vehicle stays where it came back until the plan flies it
+        active = core.mode is ControlMode.ACTIVE and core.runner is not None
+        return odom(t, p=core.runner.ref_p if active else back)
+
+    res = drive(core, ap, 3.5, 7.0, odom_fn=follows)
+    assert core.mode is ControlMode.ACTIVE and "plan resumes" in core.reason, core.reason
+    # Then the plan flies on from there: the move's reference keeps the vehicle's altitude
+    assert core.runner is not None
+    assert math.isclose(core.runner.ref_p[2], back[2], abs_tol=1e-9)
+    # and no setpoint before or after the resume pulls it back towards the old hover point
+    assert all(r.setpoint is not None and r.setpoint.a_ned_mps2[2] <= 1e-9 for r in res)
 
 
 def test_re_engage_after_a_loss_resumes_the_plan_from_where_the_vehicle_is():
