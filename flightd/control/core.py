@@ -616,17 +616,26 @@ class ControlCore:
         assert self.mission is not None
         return self._mission_suspended or self.mission.core.state in RESUMABLE_MISSION_STATES
 
-    def _resume_mission(self, t_s: float, fresh: Odometry | None, link_ok: bool, flying: bool) -> bool:
+    def _back_for(self, t_s: float, fresh: Odometry | None, link_ok: bool, flying: bool) -> float | None:
+        """How long odometry has been fresh again, once that is resume_after_loss_s with the vehicle
+        still flying offboard (else None, and a gap starts the count again)."""
         if fresh is None or not link_ok or not flying or self._reanchor_on_fresh:
             self._fresh_since = None
-            return False
+            return None
         if self._fresh_since is None:
             self._fresh_since = t_s
         back_s = t_s - self._fresh_since
         if back_s < self.cfg.resume_after_loss_s:
+            return None
+        self._fresh_since = None
+        return back_s
+
+    def _resume_mission(self, t_s: float, fresh: Odometry | None, link_ok: bool, flying: bool) -> bool:
+        back_s = self._back_for(t_s, fresh, link_ok, flying)
+        if back_s is None:
             return False
         assert self.mission is not None
-        self._mission_suspended, self._fresh_since = False, None
+        self._mission_suspended = False
         state = self.mission.core.state.value
         return self._set(ControlMode.ACTIVE, f"odometry back for {back_s:.1f} s: mission resumes ({state})")
 
@@ -643,16 +652,11 @@ class ControlCore:
         return True
 
     def _resume_plan(self, t_s: float, fresh: Odometry | None, link_ok: bool, flying: bool) -> bool:
-        if fresh is None or not link_ok or not flying or self._reanchor_on_fresh:
-            self._fresh_since = None
-            return False
-        if self._fresh_since is None:
-            self._fresh_since = t_s
-        back_s = t_s - self._fresh_since
-        if back_s < self.cfg.resume_after_loss_s:
+        back_s = self._back_for(t_s, fresh, link_ok, flying)
+        if back_s is None or fresh is None:
             return False
         assert self.runner is not None
-        self._plan_suspended, self._fresh_since = False, None
+        self._plan_suspended = False
         self.runner.restart_from(fresh.p_ned_m)
         step = self.runner.steps[self.runner.index].name
         return self._set(ControlMode.ACTIVE, f"odometry back for {back_s:.1f} s: plan resumes ({step})")
