@@ -170,3 +170,13 @@ def test_daemon_sends_ready_status_and_watchdog(tmp_path):
     ), got
     assert any("STOPPING=1" in g for g in got), got
     assert proc.returncode == 0
+
+
+def test_unit_starts_the_daemon_at_the_latency_priority_without_a_capability():
+    # The service manager applies Nice= before it drops privileges, so the pixel-to-setpoint
+    # threads start at LATENCY_NICE although the unit grants no CAP_SYS_NICE.
+    from flightd.priority import LATENCY_NICE
+
+    nice = [line.removeprefix("Nice=") for line in UNIT.read_text().splitlines() if line.startswith("Nice=")]
+    assert nice == [str(LATENCY_NICE)], nice
+    assert "AmbientCapabilities=\n" in UNIT.read_text()  # still no capabilities
