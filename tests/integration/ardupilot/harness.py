@@ -46,6 +46,7 @@ from flightd.link.codec import MavCodec, mavlink  # noqa: E402
 from flightd.link.modes import MAV_MODE_FLAG_SAFETY_ARMED, copter_mode_name  # noqa: E402
 from flightd.link.transport import UdpTransport  # noqa: E402
 from flightd.link.url import parse_url  # noqa: E402
+from flightd.operator.statustext import Reassembler  # noqa: E402
 
 # The project's checkout sits beside shared/ (as in CI), which holds the ArduCopter SITL build.
 DEFAULT_BIN = str(Path(__file__).resolve().parents[3].parent / "shared" / "ardupilot" / "arducopter")
@@ -113,6 +114,7 @@ class Observer:
         # datagram; above 1750 us it is FLTMODE6, STABILIZE, the mode the SITL boots in.
         self.rc[4] = 1800
         self._rc_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._texts = Reassembler()
 
     async def start(self) -> None:
         await self.transport.start()
@@ -174,8 +176,17 @@ class Observer:
                 pwm = {i: int(getattr(m, f"servo{i}_raw", 0)) for i in range(1, 17)}
                 self.servo.append((m.time_usec * 1e-6, pwm))
             elif kind == "STATUSTEXT":
+                # ArduPilot sends a text longer than 50 characters as chunks (id, chunk_seq)
                 txt = m.text.decode(errors="replace") if isinstance(m.text, bytes) else str(m.text)
-                self.statustext.append((self.t_s, txt.rstrip("\x00")))
+                whole = self._texts.feed(
+                    hdr.srcSystem,
+                    hdr.srcComponent,
+                    int(getattr(m, "id", 0)),
+                    int(getattr(m, "chunk_seq", 0)),
+                    txt,
+                )
+                if whole is not None:
+                    self.statustext.append((self.t_s, whole))
             elif kind == "COMMAND_ACK":
                 self.acks.append((self.t_s, int(m.command), int(m.result)))
 
