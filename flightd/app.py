@@ -72,6 +72,7 @@ SENSOR_REPORT_PERIOD_S = 5.0  # sensor health and perception counters in the log
 def link_config(profile: Profile) -> LinkConfig:
     ap = profile.autopilot
     signing = None
+    state_file = None
     if ap.signing.key_file:
         signing = SigningConfig(
             key=load_key(ap.signing.key_file),
@@ -79,6 +80,7 @@ def link_config(profile: Profile) -> LinkConfig:
             sign_outgoing=ap.signing.sign_outgoing,
             unsigned=UnsignedPolicy(ap.signing.unsigned),
         )
+        state_file = ap.signing_state_file or str(default_state_path(ap.signing.key_file, "autopilot"))
     s = profile.servo
     servo = ServoMapping(
         servo_instance=s.servo_instance,
@@ -99,6 +101,7 @@ def link_config(profile: Profile) -> LinkConfig:
         attitude_rate_hz=ap.attitude_rate_hz,
         imu_rate_hz=ap.imu_rate_hz,
         signing=signing,
+        signing_state_file=state_file,
         servo=servo,
     )
 

@@ -53,6 +53,11 @@ class AutopilotSection:
         "one flight per seed however busy the machine (0: off, real time)",
     )
     signing: SigningSection = section(SigningSection)
+    signing_state_file: str | None = param(
+        None,
+        doc="signing timestamps kept across restarts (replay protection); unset = "
+        "$STATE_DIRECTORY/autopilot_signing_state.json, else beside signing.key_file",
+    )
 
     def validate(self) -> None:
         _check_url(self.url)

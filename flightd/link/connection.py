@@ -45,7 +45,7 @@ from flightd.link.codec import MavCodec, mavlink
 from flightd.link.flavours import Flavour, Px4Flavour, ServoMapping, flavour_for, mode_name
 from flightd.link.modes import MAV_MODE_FLAG_SAFETY_ARMED
 from flightd.link.odometry import OdometryComposer, message_time_s
-from flightd.link.signing import SigningConfig
+from flightd.link.signing import SigningConfig, SigningStateKeeper
 from flightd.link.timesync import Verdict
 from flightd.link.transport import Transport, _ReconnectingStream, make_transport
 from flightd.link.url import LinkUrl, Scheme, parse_url
@@ -143,6 +143,7 @@ class LinkConfig:
     attitude_rate_hz: float = 200.0  # ArduPilot: ATTITUDE_QUATERNION when composing odometry
     imu_rate_hz: float = 50.0
     signing: SigningConfig | None = None
+    signing_state_file: str | None = None  # signing timestamps kept across restarts; None: not kept
     servo: ServoMapping = field(default_factory=ServoMapping)
 
 
@@ -155,6 +156,10 @@ class MavlinkConnection:
         self.bus = bus
         self.clock = clock or LinkClock()
         self.codec = MavCodec(config.system_id, config.component_id, config.signing)
+        # Restored here, so an unreadable state file refuses start-up naming the file.
+        self.signing_state = SigningStateKeeper(
+            config.signing_state_file if config.signing is not None else None, self.codec
+        )
         self._texts = Reassembler()  # chunked STATUSTEXTs from the autopilot
         self.transport: Transport = make_transport(self.url, self._on_bytes)
         self.flavour: Flavour = Px4Flavour(config.target_system or 1, 1)
@@ -202,11 +207,15 @@ class MavlinkConnection:
     async def start(self) -> None:
         if hasattr(self.transport, "learn_peer"):
             self.transport.learn_peer = False  # speak only to the identified autopilot
+        # Saved before the first frame is signed: a crash soon after must not let the next start
+        # reuse this run's timestamps.
+        self.signing_state.save_now()
         await self.transport.start()
         for coro, name in (
             (self._heartbeat_loop(), "heartbeat"),
             (self._timesync_loop(), "timesync"),
             (self._watchdog_loop(), "link watchdog"),
+            (self.signing_state.run(), "signing state"),
         ):
             self._tasks.append(asyncio.create_task(coro, name=f"link {name}"))
         log.info(
@@ -224,6 +233,7 @@ class MavlinkConnection:
             with contextlib.suppress(asyncio.CancelledError):
                 await t
         await self.transport.close()
+        self.signing_state.save_now()
 
     def add_listener(self, fn: Callable[[Any], None]) -> None:
         """Called with every decoded message from the autopilot (recorder, tests)."""

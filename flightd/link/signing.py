@@ -13,6 +13,7 @@ what it signed after its last save.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import hashlib
 import json
@@ -24,6 +25,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
+
+from flightd.log import get_logger
+
+log = get_logger("flightd.signing")
 
 SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01T00:00:00Z, origin of the signing timestamp
 MSG_ID_RADIO_STATUS = 109  # radios inject it unsigned; the MAVLink signing guide says to accept it
@@ -170,3 +176,49 @@ def default_state_path(
         return Path(state_dir) / f"{link}_signing_state.json"
     key = Path(key_file)
     return key.with_name(f"{key.name}.{link}_state.json")
+
+
+class SigningStateKeeper:
+    """Keeps one link's signing state on disk: restored at construction (an unreadable file refuses
+    start-up there, naming the file), saved at start, every SAVE_PERIOD_S while it changes, at once
+    when `save_soon` is set (an accepted signed write), and at close. `codec` is a MavCodec."""
+
+    def __init__(self, path: str | os.PathLike[str] | None, codec: Any) -> None:
+        self.path = Path(path) if path is not None else None
+        self.codec = codec
+        self.saved: SigningState | None = None
+        self.save_soon = asyncio.Event()
+        if self.path is not None:
+            codec.restore_signing_state(load_state(self.path))
+
+    def save_now(self) -> None:
+        """Write the state now if it changed since the last save (errors are logged, not raised)."""
+        if self.path is None:
+            return
+        state = self.codec.signing_state()
+        if state == self.saved:
+            return
+        try:
+            save_state(self.path, state)
+        except OSError as e:
+            log.warning("signing state not saved", path=str(self.path), error=str(e))
+            return
+        self.saved = state
+
+    async def run(self) -> None:
+        """Save while running, until cancelled (nothing to do without a path)."""
+        if self.path is None:
+            return
+        while True:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.save_soon.wait(), SAVE_PERIOD_S)
+            self.save_soon.clear()
+            state = self.codec.signing_state()
+            if state == self.saved:
+                continue
+            try:  # fsync can take a while on an SD card: not on the event loop
+                await asyncio.to_thread(save_state, self.path, state)
+            except OSError as e:
+                log.warning("signing state not saved", path=str(self.path), error=str(e))
+                continue
+            self.saved = state

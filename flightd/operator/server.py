@@ -68,19 +68,11 @@ import struct
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from flightd.bus import Bus
 from flightd.link.codec import MavCodec, MAVLinkMessage
-from flightd.link.signing import (
-    SAVE_PERIOD_S,
-    SigningConfig,
-    SigningState,
-    UnsignedPolicy,
-    load_state,
-    save_state,
-)
+from flightd.link.signing import SigningConfig, SigningStateKeeper, UnsignedPolicy
 from flightd.link.transport import Transport, make_transport
 from flightd.link.url import Scheme, parse_url
 from flightd.log import get_logger
@@ -260,15 +252,11 @@ class OperatorServer:
         self._clients: collections.OrderedDict[Any, _Client] = collections.OrderedDict()
         self._sources: set[tuple[int, int]] = set()  # single-peer links: (system, component) heard
         self._statustext_id = 0
-        self._state_path = (
-            Path(config.signing_state_file) if config.signing and config.signing_state_file else None
+        # Here, not in start(): an unreadable state file refuses start-up with the others
+        # (SigningError names the file and how to reset it).
+        self.signing_state = SigningStateKeeper(
+            config.signing_state_file if config.signing and config.signing_state_file else None, self.codec
         )
-        self._saved_state: SigningState | None = None
-        self._save_soon = asyncio.Event()  # an accepted signed write: save now, not at the next period
-        if self._state_path is not None:
-            # Here, not in start(): an unreadable state file refuses start-up with the others
-            # (SigningError names the file and how to reset it).
-            self.codec.restore_signing_state(load_state(self._state_path))
         self.counts = {
             "param_requests": 0,
             "param_sets": 0,
@@ -301,8 +289,7 @@ class OperatorServer:
                 tg.create_task(self._heartbeat_loop(), name="operator heartbeat")
                 tg.create_task(self._telemetry_loop(), name="operator telemetry")
                 tg.create_task(self._state_loop(), name="operator statustext")
-                if self._state_path is not None:
-                    tg.create_task(self._signing_state_loop(), name="operator signing state")
+                tg.create_task(self.signing_state.run(), name="operator signing state")
         finally:
             await self.close()
 
@@ -313,33 +300,7 @@ class OperatorServer:
 
     def save_signing_state(self) -> None:
         """Write the signing state now if it changed since the last save (errors are logged)."""
-        if self._state_path is None:
-            return
-        state = self.codec.signing_state()
-        if state == self._saved_state:
-            return
-        try:
-            save_state(self._state_path, state)
-        except OSError as e:
-            log.warning("signing state not saved", path=str(self._state_path), error=str(e))
-            return
-        self._saved_state = state
-
-    async def _signing_state_loop(self) -> None:
-        assert self._state_path is not None
-        while True:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._save_soon.wait(), SAVE_PERIOD_S)
-            self._save_soon.clear()
-            state = self.codec.signing_state()
-            if state == self._saved_state:
-                continue
-            try:  # fsync can take a while on an SD card: not on the event loop
-                await asyncio.to_thread(save_state, self._state_path, state)
-            except OSError as e:
-                log.warning("signing state not saved", path=str(self._state_path), error=str(e))
-                continue
-            self._saved_state = state
+        self.signing_state.save_now()
 
     async def _heartbeat_loop(self) -> None:
         while True:
@@ -636,7 +597,7 @@ class OperatorServer:
         denied = self._write_allowed(m)
         if not denied and self.config.signing is not None:
             # A signed write acted on: its frame must be old on disk before a crash can forget it.
-            self._save_soon.set()
+            self.signing_state.save_soon.set()
         lock = "" if denied else self.flight_lock()
         if denied:
             ok, reason = False, f"{name} refused: {denied}"
@@ -660,7 +621,7 @@ class OperatorServer:
         denied = self._write_allowed(m)
         if not denied and self.config.signing is not None:
             # A signed write acted on: its frame must be old on disk before a crash can forget it.
-            self._save_soon.set()
+            self.signing_state.save_soon.set()
         if denied:
             result, text = MAV_RESULT_DENIED, f"command {cmd_id} refused: {denied}"
             decision = None

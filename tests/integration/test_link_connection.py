@@ -13,6 +13,7 @@ import asyncio
 import collections
 import contextlib
 import math
+import socket
 import time
 from typing import Any
 
@@ -654,4 +655,36 @@ async def test_a_chunked_autopilot_statustext_is_logged_whole_once(free_udp_port
         assert said == [text]
     finally:
         await fake.close()
+        await conn.close()
+
+
+async def test_a_signed_frame_captured_before_a_restart_is_refused_after_it(free_udp_port, tmp_path):
+    key = bytes(range(32))
+    good = SigningConfig(key, unsigned=UnsignedPolicy.REJECT)
+    state = tmp_path / "autopilot_signing_state.json"
+    # Given a signed link that heard a signed autopilot, and a frame of it captured on the way
+    port = free_udp_port()
+    conn, _bus = await connect(f"udpin:127.0.0.1:{port}", signing=good, signing_state_file=str(state))
+    fake = FakeAutopilot(f"udpout:127.0.0.1:{port}", signing=SigningConfig(key))
+    await fake.start()
+    try:
+        captured = fake.codec.encode(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3))
+        await conn.wait_heartbeat(5)
+        await asyncio.sleep(0.5)  # heartbeats after the captured one
+        sent_before = conn.codec.signing_state().timestamp
+    finally:
+        await fake.close()
+        await conn.close()
+    # When the daemon restarts and the captured frame is played to it
+    port = free_udp_port()
+    conn, _bus = await connect(f"udpin:127.0.0.1:{port}", signing=good, signing_state_file=str(state))
+    replayer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        replayer.sendto(captured, ("127.0.0.1", port))
+        await wait_for(lambda: conn.codec.stats.rx_replayed >= 1, 5, "the replay refused")
+        # Then it is refused as a replay, and its own timestamps go on past the ones it signed before
+        assert conn.codec.stats.rx_messages == 0
+        assert conn.codec.signing_state().timestamp > sent_before
+    finally:
+        replayer.close()
         await conn.close()

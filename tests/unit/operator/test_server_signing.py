@@ -14,10 +14,10 @@ import pytest
 from flightd.bus import Bus
 from flightd.config import Profile
 from flightd.link import codec as codec_module
+from flightd.link import signing as signing_module
 from flightd.link.codec import MavCodec
 from flightd.link.signing import SigningConfig, UnsignedPolicy, load_state
 from flightd.msgs import Autopilot, VehicleStatus
-from flightd.operator import server as server_module
 from flightd.operator.params import ParamTable
 from flightd.operator.server import OperatorServer, OperatorServerConfig
 
@@ -231,7 +231,7 @@ async def test_an_accepted_write_is_saved_at_once_so_a_crash_does_not_reopen_it(
     free_udp_port: Callable[[], int], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # No periodic save during the test: only the save an accepted write asks for can happen.
-    monkeypatch.setattr(server_module, "SAVE_PERIOD_S", 3600.0)
+    monkeypatch.setattr(signing_module, "SAVE_PERIOD_S", 3600.0)
     # Given a running server that accepted a signed write and then died without closing
     state = tmp_path / "signing.json"
     port = free_udp_port()
