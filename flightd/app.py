@@ -96,6 +96,7 @@ def link_config(profile: Profile) -> LinkConfig:
         system_id=ap.system_id,
         component_id=ap.component_id,
         target_system=ap.target_system,
+        target_component=ap.target_component,
         heartbeat_timeout_s=ap.heartbeat_timeout_s,
         odometry_rate_hz=ap.odometry_rate_hz,
         attitude_rate_hz=ap.attitude_rate_hz,

@@ -39,6 +39,9 @@ class AutopilotSection:
     system_id: int = param(1, "", 1, 255, "our MAVLink system id (a companion shares the vehicle's)")
     component_id: int = param(191, "", 1, 255, "our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)")
     target_system: int = param(0, "", 0, 255, "autopilot system id; 0 = the first one heard")
+    target_component: int = param(
+        0, "", 0, 255, "autopilot component id; 0 = the component of the first autopilot heartbeat"
+    )
     heartbeat_timeout_s: float = param(3.0, "s", 0.5, 30.0, "link declared lost after this silence")
     connect_timeout_s: float = param(60.0, "s", 1.0, 3600.0, "give up start-up if no autopilot by then")
     odometry_rate_hz: float = param(200.0, "Hz", 10.0, 500.0, "requested ODOMETRY / LOCAL_POSITION_NED rate")

@@ -67,3 +67,19 @@ def test_the_hardware_profile_serves_a_signed_operator_link_flightctl_can_reach(
     )
     assert app.operator is not None and app.operator.codec.signing is not None
     assert app.operator.config.signing_state_file == str(tmp_path / "operator_signing_state.json")
+
+
+def test_the_autopilot_link_is_built_with_its_target_component_and_signing_state(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from flightd.app import link_config
+
+    key = tmp_path / "autopilot.key"
+    key.write_bytes(bytes(range(32)))
+    os.chmod(key, 0o600)
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path))
+    p = load(Profile, {"autopilot": {"target_component": 1, "signing": {"key_file": str(key)}}})
+    cfg = link_config(p)
+    assert cfg.target_component == 1  # only the flight controller, not a gimbal or camera on sysid 1
+    assert cfg.signing_state_file == str(tmp_path / "autopilot_signing_state.json")
+    assert link_config(Profile()).signing_state_file is None  # no signing, nothing to keep
