@@ -25,8 +25,10 @@ if _REPO_ROOT not in sys.path:
 
 LOOPBACK = "127.0.0.1"
 
-settings.register_profile("deterministic", derandomize=True)
-settings.register_profile("explore", derandomize=False)
+# No per-example deadline: on a loaded machine an example's wall time says nothing about the code
+# (a 200 ms default deadline failed a pure-function property at load average 13).
+settings.register_profile("deterministic", derandomize=True, deadline=None)
+settings.register_profile("explore", derandomize=False, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import itertools
 import json
 import os
@@ -34,37 +33,10 @@ from typing import Any
 from mcap.reader import make_reader
 
 from flightd.harness import GcsObserver, SitlPorts, start_daemon, start_sim
+from flightd.record.live_client import FoxgloveClient
 
 SCENARIO = "profiles/scenarios/peg_insertion.yaml"
 PROFILE = "profiles/sitl_mission.yaml"
-
-
-async def live_client(port: int, stop: asyncio.Event, counts: dict[str, int]) -> None:
-    """Subscribe to every advertised channel and read until told to stop (a Foxglove client)."""
-    import websockets
-
-    async with websockets.connect(
-        f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]
-    ) as ws:
-        sub_id = 0
-        topics: dict[int, str] = {}
-        while not stop.is_set():
-            try:
-                m = await asyncio.wait_for(ws.recv(), 0.5)
-            except TimeoutError:
-                continue
-            if isinstance(m, str):
-                d = json.loads(m)
-                if d.get("op") == "advertise":
-                    subs = []
-                    for ch in d["channels"]:
-                        sub_id += 1
-                        topics[sub_id] = ch["topic"]
-                        subs.append({"id": sub_id, "channelId": ch["id"]})
-                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-            elif m[0] == 1:
-                sid = int.from_bytes(m[1:5], "little")
-                counts[topics.get(sid, "?")] += 1
 
 
 def analyse(path: Path) -> dict[str, Any]:
@@ -108,20 +80,17 @@ async def fly(seconds: float, live: bool, out: Path, overrides: list[str]) -> di
     sets = [f"sensors.sim_port={sensor_port}", "record.autostart=true", f"record.directory={out}", *overrides]
     sets += ["live.enabled=true", "live.port=0"] if live else ["live.enabled=false"]
     daemon = await start_daemon(ports, profile=PROFILE, overrides=sets)
-    counts: dict[str, int] = defaultdict(int)
-    stop = asyncio.Event()
-    client = None
+    client: FoxgloveClient | None = None
     try:
         await daemon.wait_event("recording started", 60)
         if live:
             url = (await daemon.wait_event("live view serving", 60))["url"]
-            client = asyncio.create_task(live_client(int(url.rsplit(":", 1)[1]), stop, counts))
+            client = FoxgloveClient(int(url.rsplit(":", 1)[1]))  # every channel, images included
+            client.start()
         await asyncio.sleep(seconds)
     finally:
-        stop.set()
         if client is not None:
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(client, 5)
+            await client.close()
         await daemon.stop()
         await gcs.close()
         await sim.stop()
@@ -135,8 +104,8 @@ async def fly(seconds: float, live: bool, out: Path, overrides: list[str]) -> di
         "sim_real_time_factor": sim_report.get("real_time_factor"),
         "load_avg_1m": round(os.getloadavg()[0], 2),
     }
-    if live:
-        res["live_received"] = dict(counts)
+    if client is not None:
+        res["live_received"] = dict(client.counts)
     return res
 
 

@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from flightd.harness import SitlPorts, start_daemon, start_sim
 
-from .test_sitl_mavproxy import STEP_TIMEOUT_S, MavProxy
+from .test_sitl_mavproxy import SIGNING_PASSPHRASE, STEP_TIMEOUT_S, MavProxy, start_signed_operator_link
 from .test_sitl_operator import HOLD_PLAN, flightctl
 
 pytestmark = [pytest.mark.sitl, pytest.mark.timeout(300)]
@@ -139,21 +139,8 @@ async def test_mavproxy_flightctl_and_a_qgc_client_share_the_operator_link(tmp_p
 async def test_on_a_signed_link_an_unsigned_qgc_client_gets_nothing_while_signed_stations_work(
     tmp_path: Path,
 ) -> None:
-    passphrase = "flightd-sitl-key"  # MAVProxy's `signing key` takes one word
-    key = tmp_path / "operator.key"
-    key.write_text(passphrase)
-    key.chmod(0o600)
-    ports = SitlPorts.pick()
-    sim = await start_sim(ports, speed=1.0, seed=7)
-    daemon = await start_daemon(
-        ports,
-        overrides=(
-            HOLD_PLAN,
-            "control.auto_engage=false",
-            f"operator.signing.key_file={key}",
-            "operator.signing.unsigned=reject",
-        ),
-    )
+    passphrase = SIGNING_PASSPHRASE
+    ports, sim, daemon = await start_signed_operator_link(tmp_path)
     url = f"udpout:127.0.0.1:{ports.operator}"
     qgc = PoseAsQgc()  # unsigned
     mavproxy: MavProxy | None = None
@@ -164,7 +151,9 @@ async def test_on_a_signed_link_an_unsigned_qgc_client_gets_nothing_while_signed
         mavproxy = await MavProxy.start(url, tmp_path, "--cmd", f"signing key {passphrase}")
         await mavproxy.wait_for(r"Received \d+ parameters")
         # flightctl with the key lists the parameters while MAVProxy is attached
-        rc, out, err = await flightctl(url, "--key", str(key), "param", "list", "--json")
+        rc, out, err = await flightctl(
+            url, "--key", str(tmp_path / "operator.key"), "param", "list", "--json"
+        )
         assert rc == 0, err
         assert "CTL_KP_POS" in [r["name"] for r in json.loads(out)]
         mavproxy.send("param set CTL_KD_VEL 2.7")

@@ -26,7 +26,7 @@ from pathlib import Path
 import pytest
 
 from flightd.config import load_profile
-from flightd.harness import REPO_ROOT, SitlPorts, start_daemon, start_sim
+from flightd.harness import REPO_ROOT, Proc, SitlPorts, start_daemon, start_sim
 from flightd.operator.params import ParamTable
 
 from .test_sitl_operator import HOLD_PLAN, flightctl
@@ -35,6 +35,28 @@ pytestmark = [pytest.mark.sitl, pytest.mark.timeout(300)]
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"  # the dev extra installs it next to python
 STEP_TIMEOUT_S = 60.0  # each wait on MAVProxy's output; generous: the machine may be busy
+
+
+SIGNING_PASSPHRASE = "flightd-sitl-key"  # MAVProxy's `signing key` takes one word
+
+
+async def start_signed_operator_link(tmp_path: Path) -> tuple[SitlPorts, Proc, Proc]:
+    """A sim and a daemon whose operator link signs and rejects unsigned input (key: the passphrase)."""
+    key = tmp_path / "operator.key"
+    key.write_text(SIGNING_PASSPHRASE)
+    key.chmod(0o600)
+    ports = SitlPorts.pick()
+    sim = await start_sim(ports, speed=1.0, seed=7)
+    daemon = await start_daemon(
+        ports,
+        overrides=(
+            HOLD_PLAN,
+            "control.auto_engage=false",
+            f"operator.signing.key_file={key}",
+            "operator.signing.unsigned=reject",
+        ),
+    )
+    return ports, sim, daemon
 
 
 class MavProxy:
@@ -168,21 +190,8 @@ async def test_mavproxy_lists_shows_and_sets_parameters_with_only_master(tmp_pat
 
 
 async def test_mavproxy_with_the_signing_key_sets_parameters_on_a_signed_link(tmp_path: Path) -> None:
-    passphrase = "flightd-sitl-key"  # MAVProxy's `signing key` takes one word
-    key = tmp_path / "operator.key"
-    key.write_text(passphrase)
-    key.chmod(0o600)
-    ports = SitlPorts.pick()
-    sim = await start_sim(ports, speed=1.0, seed=7)
-    daemon = await start_daemon(
-        ports,
-        overrides=(
-            HOLD_PLAN,
-            "control.auto_engage=false",
-            f"operator.signing.key_file={key}",
-            "operator.signing.unsigned=reject",
-        ),
-    )
+    passphrase = SIGNING_PASSPHRASE
+    ports, sim, daemon = await start_signed_operator_link(tmp_path)
     url = f"udpout:127.0.0.1:{ports.operator}"
     mavproxy: MavProxy | None = None
     try:

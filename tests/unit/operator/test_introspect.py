@@ -19,6 +19,7 @@ from flightd.msgs import ControlMode, ControlState
 from flightd.operator.params import ParamTable
 from flightd.operator.server import OperatorServer, OperatorServerConfig
 from flightd.operator.tunnel import PAYLOAD_REPLY
+from tests.unit.operator.test_server import running
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -30,14 +31,8 @@ async def daemon(port: int, providers: dict[str, Any] | None = None) -> AsyncIte
     server = OperatorServer(cfg, ParamTable(Profile()), bus, lambda: 0.0, providers=providers)
     server.providers["top"] = lambda: {"topics": bus.top(), "operator_link": server.status()}
     bus.topic("control_state", ControlState).publish(ControlState(1.0, ControlMode.IDLE, "start"))
-    await server.start()
-    task = asyncio.create_task(server.run())
-    try:
+    async with running(server):
         yield server
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
 
 
 @contextlib.asynccontextmanager

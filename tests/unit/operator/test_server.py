@@ -96,6 +96,19 @@ def _pid(m: Any) -> str:
 
 
 @contextlib.asynccontextmanager
+async def running(server: OperatorServer) -> AsyncIterator[OperatorServer]:
+    """Start `server` and run it until the block ends."""
+    await server.start()
+    task = asyncio.create_task(server.run())
+    try:
+        yield server
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+@contextlib.asynccontextmanager
 async def serving(
     port: int, *, handlers: dict[str, Any] | None = None, **cfg: Any
 ) -> AsyncIterator[tuple[OperatorServer, Bus, ParamTable]]:
@@ -104,14 +117,8 @@ async def serving(
     table = ParamTable(Profile())
     config = OperatorServerConfig(f"udpin:127.0.0.1:{port}", SYSID, **{"telemetry_rate_hz": 20.0, **cfg})
     server = OperatorServer(config, table, bus, lambda: 42.0, handlers=handlers)
-    await server.start()
-    task = asyncio.create_task(server.run())
-    try:
+    async with running(server):
         yield server, bus, table
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
 
 
 async def _hello(gs: GroundStation) -> None:

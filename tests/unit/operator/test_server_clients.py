@@ -17,7 +17,7 @@ from flightd.operator.commands import FLIGHTD_CMD_ENGAGE, MAV_RESULT_DENIED
 from flightd.operator.params import ParamTable
 from flightd.operator.server import OperatorServer, OperatorServerConfig
 
-from .test_server import COMP, KEY, SYSID, GroundStation, _hello, _pid
+from .test_server import COMP, KEY, SYSID, GroundStation, _hello, _pid, running
 
 QUIET_S = 0.5  # after the asker has its answer, how long the others are watched for a stray copy
 DEADLINE_S = 10.0
@@ -32,14 +32,8 @@ async def serving(url: str, **cfg: Any) -> AsyncIterator[OperatorServer]:
     )
     config = OperatorServerConfig(url, SYSID, **{"telemetry_rate_hz": 20.0, **cfg})
     server = OperatorServer(config, ParamTable(Profile()), bus, lambda: 0.0)
-    await server.start()
-    task = asyncio.create_task(server.run())
-    try:
+    async with running(server):
         yield server
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
 
 
 @contextlib.asynccontextmanager

@@ -21,7 +21,7 @@ from flightd.msgs import Autopilot, VehicleStatus
 from flightd.operator.params import ParamTable
 from flightd.operator.server import OperatorServer, OperatorServerConfig
 
-from .test_server import COMP, KEY, SYSID, GroundStation, _hello, _pid
+from .test_server import COMP, KEY, SYSID, GroundStation, _hello, _pid, running
 
 DEADLINE_S = 10.0
 
@@ -57,14 +57,8 @@ async def serving(
         signing_state_file=str(state_file) if state_file else None,
     )
     server = OperatorServer(cfg, table, bus, lambda: 0.0)
-    await server.start()
-    task = asyncio.create_task(server.run())
-    try:
+    async with running(server):
         yield server, table
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
 
 
 class TcpStation:
