@@ -150,6 +150,7 @@ class ControllerOutput:
     contact: bool
     a_body: FloatArray = field(default_factory=lambda: np.zeros(6))
     lock_track_id: int | None = None  # ask the tracker to follow this track (RELEASE_TRACK: let go)
+    square_error_deg: float = math.nan  # tip axis to the wall normal; NaN: no wall plane
 
 
 def plane_to_body(plane: WallPlane, T_body_cam: FloatArray) -> PlaneBody | None:
@@ -281,7 +282,7 @@ class MissionController:
 
         v_b = R_wb.T @ np.asarray(odom.v_ned_mps, dtype=np.float64)
         n_b: FloatArray | None = None
-        wall_d = math.nan
+        wall_d = square_deg = math.nan
         pl = self.plane
         age_s = t_s - pl.t_s if pl is not None else math.inf
         if pl is not None and age_s <= self.cfg.plane_timeout_s:
@@ -290,6 +291,8 @@ class MissionController:
             # policy's d_dot = n . v (n points out of the wall, so flying at it shrinks d).
             d_b = pl.d_m + float(n_b @ v_b) * max(0.0, age_s)
             wall_d = float(n_b @ p_tip_b) + d_b
+            # Square: the tip axis points into the wall, against its outward normal.
+            square_deg = math.degrees(math.acos(max(-1.0, min(1.0, -float(n_b @ ee_axis_b)))))
 
         p_target_c: FloatArray | None = None
         align = math.nan
@@ -322,6 +325,7 @@ class MissionController:
                 manual_rate_mps=manual_rate_mps,
                 commands=tuple(commands),
                 target_why=target_why(target),
+                normal_error_deg=square_deg,
             )
         )
         lock: int | None = None
@@ -377,7 +381,9 @@ class MissionController:
             a_star = a_star.copy()
             a_star[5] += self._search_yaw_accel(odom, mo)
         sp = self._setpoint(t_s, odom, R_wb, a_star, dt, mo)
-        out = ControllerOutput(sp, mo, debug, tuple(outputs), wall_d, align, contact, a_star, lock)
+        out = ControllerOutput(
+            sp, mo, debug, tuple(outputs), wall_d, align, contact, a_star, lock, square_deg
+        )
         self.last = out
         return out
 

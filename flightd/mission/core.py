@@ -250,6 +250,14 @@ class MissionConfig:
         0.5,
         "tip-to-target error parallel to the wall counted as aligned (thesis: 2-3 cm system precision)",
     )
+    square_tolerance_deg: float = param(
+        5.0,
+        "deg",
+        0.0,
+        45.0,
+        "APPROACH waits until the tip axis is within this angle of the wall normal: normal keeping "
+        "squares the tip to an angled wall first (0: not checked)",
+    )
     align_settle_s: float = param(
         1.0, "s", 0.0, 30.0, "aligned this long before APPROACH starts (thesis: oscillations settle first)"
     )
@@ -397,6 +405,7 @@ class MissionInputs:
     manual_rate_mps: float = 0.0  # operator stick on the distance axis, + away from the wall
     commands: tuple[MissionCommand, ...] = ()
     target_why: str = ""  # why the tracker follows the target it does (goes into the ALIGN reason)
+    normal_error_deg: float = math.nan  # angle of the tip axis to the wall normal; NaN: unknown
 
 
 @dataclass(frozen=True, slots=True)
@@ -859,6 +868,9 @@ class MissionCore:
             at_standoff = self.distance_ref_m == self._clamp_ref(self.standoff_m)
             if not (at_standoff and abs(d - self.standoff_m) <= c.distance_tolerance_m):
                 return f"standoff {self.standoff_m:.2f} m (is {d:.2f} m)"
+        if c.square_tolerance_deg > 0 and not abs(inp.normal_error_deg) <= c.square_tolerance_deg:
+            self._aligned_since = t  # the settle time counts from squared and aligned
+            return f"tip square to the wall within {c.square_tolerance_deg:g} deg (is {inp.normal_error_deg:.1f} deg)"
         if t - self._aligned_since < c.align_settle_s:
             return f"aligned for {c.align_settle_s:g} s"
         self._go(

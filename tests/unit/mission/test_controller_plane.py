@@ -42,3 +42,19 @@ def test_an_old_plane_moves_with_the_vehicle_velocity(v_north_mps: float, age_s:
     out = ctrl.step(age_s, odom, None, 0.0, math.nan, True)
     # Then: the tip is 1 m - v age from the wall
     assert out.wall_distance_m == pytest.approx(tip_m, abs=1e-9)
+
+
+@pytest.mark.parametrize("wall_yaw_deg", [0.0, 12.0, -25.0])
+def test_the_tip_to_normal_angle_of_an_angled_wall(wall_yaw_deg: float) -> None:
+    # Given the default rig (tip axis = body forward at arm angle 0) and a wall turned by wall_yaw_deg
+    ctrl = controller()
+    a = math.radians(wall_yaw_deg)
+    n_b = np.array([-math.cos(a), -math.sin(a), 0.0])  # out of the wall, towards the vehicle
+    ctrl.plane = PlaneBody(0.0, n_b, 2.0)
+    odom = Odometry(0.01, (0.0, 0.0, -1.5), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    out = ctrl.step(0.01, odom, None, 0.0, math.nan, True)
+    # Then the angle the mission checks before APPROACH is the wall's yaw to the body
+    assert out.square_error_deg == pytest.approx(abs(wall_yaw_deg), abs=1e-6)
+    # and with no plane it is unknown
+    ctrl.plane = None
+    assert math.isnan(ctrl.step(0.02, odom, None, 0.0, math.nan, True).square_error_deg)

@@ -53,6 +53,7 @@ class Sim:
         self.t_s = 0.0
         self.wall_m = wall_m
         self.align_error_m = align_error_m
+        self.square_deg = 0.0  # tip axis to wall normal (normal keeping has squared it)
         self.target_from_s = 0.5  # the tracker confirms the target after this long
         self.out: MissionOutput | None = None
         self.log: list[MissionOutput] = []
@@ -69,6 +70,7 @@ class Sim:
             odometry_fresh=True,
             limits_ok=True,
             contact=self.wall_m <= self.cfg.contact_distance_m + 0.005,
+            normal_error_deg=self.square_deg,
         )
         return dataclasses.replace(base, **override)
 
@@ -156,6 +158,31 @@ def test_flight_card_nominal_sequence_and_hold_duration() -> None:
     )
     assert sim.log[-1].distance_ref_m == pytest.approx(CFG.standoff_m + CFG.retreat_distance_m)
     assert sim.log[-1].weights.visual_servo == 0.0
+
+
+def test_approach_waits_until_normal_keeping_has_squared_the_tip_to_the_wall() -> None:
+    # Given a vehicle aligned at the standoff whose tip is still 12 deg off an angled wall's normal
+    sim = Sim()
+    sim.square_deg = 12.0
+    sim.tick(commands=(cmd(K.ENGAGE),))
+    for _ in range(int(10.0 / DT_S)):
+        sim.tick()
+    # Then it does not approach, and says what it waits for
+    assert sim.out is not None and sim.out.state is S.ALIGN
+    assert "square to the wall" in sim.out.waiting_for and "12.0 deg" in sim.out.waiting_for
+    # When normal keeping has squared it, the approach starts after the settle time, not before
+    sim.square_deg = 2.0
+    t_squared = sim.t_s
+    out = sim.run_until(S.APPROACH)
+    start = next(e for e in out.events if e.to_state is S.APPROACH)
+    assert start.t_s >= t_squared + CFG.align_settle_s - 1e-9
+    # and an unknown angle (no wall plane) never counts as square
+    sim2 = Sim()
+    sim2.square_deg = math.nan
+    sim2.tick(commands=(cmd(K.ENGAGE),))
+    for _ in range(int(10.0 / DT_S)):
+        sim2.tick()
+    assert sim2.out is not None and sim2.out.state is S.ALIGN
 
 
 def test_engage_from_done_starts_another_run() -> None:
@@ -544,6 +571,7 @@ _SEGMENT = st.fixed_dictionaries(
         # the tip's distance relative to the reference (a lagging vehicle), or junk
         "lag_m": st.one_of(st.floats(-0.03, 0.03), st.floats(-0.03, 0.03), st.floats(-0.2, 0.2), _ODD),
         "align_m": st.one_of(st.floats(-0.01, 0.01), st.floats(-0.01, 0.01), st.floats(-0.05, 0.05), _ODD),
+        "square_deg": st.one_of(st.floats(0.0, 3.0), st.floats(0.0, 3.0), st.floats(0.0, 40.0), _ODD),
         "healthy": st.sampled_from(["ok"] * 12 + _FAULTS),
         "contact": st.booleans(),
         "rate": st.one_of(st.just(0.0), st.floats(-2.0, 2.0), _ODD),
@@ -565,6 +593,7 @@ def _inputs(t_s: float, ref_m: float, seg: dict[str, Any], first: bool) -> Missi
         limits_ok=seg["healthy"] != "limits",
         contact=seg["contact"],
         manual_rate_mps=seg["rate"],
+        normal_error_deg=seg["square_deg"],
         commands=tuple(seg["commands"]) if first else (),  # commands arrive once, at the segment start
     )
 
