@@ -133,9 +133,15 @@ class FrameDecoder:
                 self.rejected += 1
                 del self._buf[:total]
                 continue
-            arr = np.frombuffer(
-                bytes(self._buf[header_len + extra_len : total]), dtype=DTYPES[dtype]
-            ).reshape(shape)
+            # One copy out of the buffer (a slice and bytes() would make two of a 4.7 MB frame); the
+            # view on the buffer is gone before the buffer is trimmed.
+            arr = (
+                np.frombuffer(
+                    self._buf, dtype=DTYPES[dtype], count=payload_len // item, offset=header_len + extra_len
+                )
+                .reshape(shape)
+                .copy()
+            )
             del self._buf[:total]
             self.frames += 1
             return WireFrame(FrameKind(kind), frame_id, t_s, arr, extra)
