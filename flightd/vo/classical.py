@@ -341,7 +341,12 @@ class ClassicalOdometry:
             n_in,
             True,
             "",
-            debug={"tracks": float(n_tracks), "corners": float(n_corners), "rms_px": rms},
+            debug={
+                "tracks": float(n_tracks),
+                "corners": float(n_corners),
+                "rms_px": rms,
+                "spread": spread,
+            },
         )
 
 

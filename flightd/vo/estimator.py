@@ -36,6 +36,11 @@ class RelativePose:
     inliers: number of correspondences (or 0) that support the estimate.
     ok: False when the estimate must not be used (then ``T_prev_curr`` is the identity).
     reason: why ``ok`` is False (empty when ok).
+    keyframe_index: keyframe estimators (``flightd.vo.keyframe``) only: the frame index of the
+        keyframe this frame was measured against (None for frame-to-frame estimators or when not ok).
+    T_kf_curr, kf_covariance_6x6: the measured pose of the current camera in that keyframe's camera
+        frame and its covariance (same conventions as ``T_prev_curr`` / ``covariance_6x6``).
+    new_keyframe: the current frame is the keyframe of the frames that follow.
     """
 
     T_prev_curr: np.ndarray
@@ -44,6 +49,10 @@ class RelativePose:
     ok: bool
     reason: str = ""
     debug: dict[str, float] = field(default_factory=dict, compare=False)
+    keyframe_index: int | None = None
+    T_kf_curr: np.ndarray | None = None
+    kf_covariance_6x6: np.ndarray | None = None
+    new_keyframe: bool = False
 
 
 def failed_pose(reason: str, inliers: int = 0) -> RelativePose:

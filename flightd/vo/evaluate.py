@@ -45,6 +45,7 @@ from flightd.vo.estimator import RelativePose, RelativePoseEstimator
 from flightd.vo.flighteval import PAPER_FLIGHT_DEG, FlightEvalConfig, evaluate_flights
 from flightd.vo.flightsim import FlightConfig, FlightResult, fly_path
 from flightd.vo.imusim import imu_from_poses
+from flightd.vo.keyframe import KeyframeOdometry
 from flightd.vo.longflight import LongFlightConfig
 from flightd.vo.poses import angle_errors_deg, relative_pose
 from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward, random_trajectory
@@ -65,7 +66,15 @@ __all__ = [
 F64 = NDArray[np.float64]
 
 EVAL_ROOM_SEED0 = 20_000  # held-out rooms: the learned model trains on 1000+ and validates on 9000+
-ALL_ESTIMATORS = ("classical", "learned", "learned_no_aug", "vbpet_mono", "deepvo_mono", "ukf")
+ALL_ESTIMATORS = (
+    "classical",
+    "classical_kf",
+    "learned",
+    "learned_no_aug",
+    "vbpet_mono",
+    "deepvo_mono",
+    "ukf",
+)
 # The paper's Fig. 9 mean absolute roll / pitch / yaw errors, degrees, of the attitude along a
 # 10-minute flight: comparable with the flight-level figures only, never with the per-pair ones.
 PAPER_FLOORS_DEG = PAPER_FLIGHT_DEG
@@ -103,6 +112,8 @@ def make_estimator(name: str) -> RelativePoseEstimator | str:
     """The estimator ``name`` (any of ALL_ESTIMATORS but ukf), or why it is missing."""
     if name == "classical":
         return ClassicalOdometry()
+    if name == "classical_kf":
+        return KeyframeOdometry()
     if name in ("learned", "learned_no_aug"):
         return make_learned(name)
     if name in ("vbpet_mono", "deepvo_mono"):

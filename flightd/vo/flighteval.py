@@ -43,7 +43,7 @@ from flightd.vo.dataset import SEVEN_SCENES, Intrinsics, RgbdFrame
 from flightd.vo.estimator import RelativePose, RelativePoseEstimator
 from flightd.vo.longflight import LongFlight, LongFlightConfig, imu_for_flight, long_flight
 from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward
-from flightd.vo.ukf import ImuNoise, VisualInertialUkf
+from flightd.vo.ukf import ImuNoise, KeyframeFusion, VisualInertialUkf
 
 __all__ = [
     "FLIGHT_ROOM_SEED0",
@@ -73,7 +73,8 @@ _T_CB = np.linalg.inv(_T_BC)
 # What each row is, against the paper's rows. "metric" is always the paper's; "inputs" says whether
 # the row sees what the paper's method sees (monocular RGB for VbPET and DeepVO).
 ROW_INPUTS = {
-    "classical": ("RGB + sensor depth (features + PnP), no IMU", None),
+    "classical": ("RGB + sensor depth (features + PnP, frame to frame), no IMU", None),
+    "classical_kf": ("RGB + sensor depth (features + PnP against keyframes), no IMU", None),
     "learned": ("RGB + sensor depth (VbPET-style RGB-D network), no IMU", None),
     "learned_no_aug": ("RGB + sensor depth (VbPET-style RGB-D network, no augmentation), no IMU", None),
     "vbpet_mono": ("monocular RGB (VbPET-style: ACMix + 4/2/1 SPP), no IMU", "paper_vbpet"),
@@ -179,10 +180,14 @@ def run_flight(
     T_cam_true = T_true @ _T_BC
     fused = [e for e in cfg.fuse if e in estimators]
     ukfs: dict[str, VisualInertialUkf] = {}
+    kf_fusion: dict[str, KeyframeFusion] = {}
     for name in [*(f"ukf_{e}" for e in fused), *(["imu_only"] if cfg.imu_only else [])]:
         u = VisualInertialUkf(_T_BC, cfg.imu_noise)
         u.initialize(T_true[0], flight.v_world_mps[0])
         ukfs[name] = u
+        if name.startswith("ukf_") and getattr(estimators[name[4:]], "keyframes", False):
+            kf_fusion[name] = KeyframeFusion(u)  # clone held at the keyframe
+            kf_fusion[name].start(0)
     rows = [*estimators, *ukfs]
     T_est = {r: np.empty((n, 4, 4)) for r in rows}
     for r in rows:
@@ -214,7 +219,14 @@ def run_flight(
                 for s in range((k - 1) * fe, k * fe):
                     u.predict_imu(imu.gyro_radps[s], imu.accel_mps2[s], imu.dt_s)
                 r = results.get(name[4:]) if name.startswith("ukf_") else None
-                if r is not None and r.ok and r.covariance_6x6 is not None:
+                kff = kf_fusion.get(name)
+                if kff is not None and r is not None:
+                    fused_ok = kff.update(k, r)
+                    if fused_ok is None:
+                        failures[name] += 1
+                    elif not fused_ok:
+                        rejected[name] += 1
+                elif r is not None and r.ok and r.covariance_6x6 is not None:
                     if not u.update_relative(r.T_prev_curr, r.covariance_6x6):
                         rejected[name] += 1
                 else:

@@ -28,15 +28,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter, unscented_transform
 from numpy.typing import NDArray
 
+if TYPE_CHECKING:
+    from flightd.vo.estimator import RelativePose
+
 __all__ = [
     "GRAVITY_NED_MPS2",
     "T_BODY_CAM_FORWARD",
     "ImuNoise",
+    "KeyframeFusion",
     "UkfState",
     "VisualInertialUkf",
     "exp_so3",
@@ -422,12 +427,13 @@ class VisualInertialUkf:
             z, self._meas_cov(cov_6x6, R_meas), self._hx_abs, R_meas=R_meas, R_bx=R_bx, t_bx=t_bx
         )
 
-    def update_relative(self, T_prev_curr: F64, cov_6x6: F64) -> bool:
+    def update_relative(self, T_prev_curr: F64, cov_6x6: F64, *, reclone: bool = True) -> bool:
         """Camera motion since the last ``clone()`` (as ``RelativePose`` gives it), then re-clone.
 
         cov_6x6: (translation [m²], left rotation vector [rad²]) in the previous camera frame.
         The clone is moved to now whether or not the update passed the gate, so the next relative
-        measurement refers to this frame.
+        measurement refers to this frame. ``reclone=False`` keeps the clone where it is: keyframe
+        odometry measures several frames against the same keyframe (``KeyframeFusion``).
         """
         self._require()
         T = np.asarray(T_prev_curr, dtype=np.float64)
@@ -437,7 +443,8 @@ class VisualInertialUkf:
         z = np.concatenate([T[:3, 3], np.zeros(3)])
         ok = self._update(z, self._meas_cov(cov_6x6, R_meas), self._hx_rel, R_meas=R_meas)
         self.last_T_prev_curr = self._relative_estimate()
-        self.clone()
+        if reclone:
+            self.clone()
         return ok
 
     def skip_relative(self) -> F64:
@@ -530,3 +537,51 @@ class VisualInertialUkf:
     def T_world_cam(self) -> F64:
         s = self.state()
         return s.T_world_body @ self.T_body_cam
+
+
+class KeyframeFusion:
+    """Feeds a keyframe odometry's results (``keyframe.KeyframeOdometry``) to a ``VisualInertialUkf``.
+
+    Stochastic cloning with the clone held at the keyframe: the clone is taken when a frame becomes
+    the keyframe (``new_keyframe``) and every later frame's T_kf_curr is a relative measurement of
+    (clone, now), the same model as frame-to-frame ``update_relative``, without re-cloning. The
+    clone keeps its cross-covariance with the current state, so the IMU's gravity reference still
+    corrects roll and pitch, while yaw follows the keyframe's estimate plus the measured motion:
+    the error grows per keyframe, not per frame.
+
+    Why not hold the keyframe's pose fixed at its estimate and update with an absolute pose? That
+    drops the keyframe's uncertainty, so the filter would trust the chained visual roll and pitch
+    over gravity (on a 1-minute flight it doubled the roll / pitch error). The cloning form treats
+    successive measurements against one keyframe as independent given the state; their shared part
+    (the keyframe's depth noise and corner positions) is small at the keyframe ages used: a pose
+    measured k frames after its keyframe has about the error of one frame pair while k stays small
+    (``keyframe.KeyframeConfig``), so the double counting is small against the IMU noise between
+    frames.
+    """
+
+    def __init__(self, ukf: VisualInertialUkf) -> None:
+        self.ukf = ukf
+        self.clone_index: int | None = None  # frame index the clone holds
+        self.mismatched = 0  # results against a keyframe the clone does not hold (IMU only)
+
+    def start(self, frame_index: int) -> None:
+        """The filter was (re)started at this frame: the clone holds it (the first keyframe)."""
+        self.ukf.clone()
+        self.clone_index = int(frame_index)
+
+    def update(self, frame_index: int, r: RelativePose) -> bool | None:
+        """Fuse this frame's result (after the IMU propagation to its time). None: no usable
+        measurement (IMU only); False: gated out; True: fused."""
+        usable = r.ok and r.T_kf_curr is not None and r.kf_covariance_6x6 is not None
+        ok: bool | None = None
+        if usable and r.keyframe_index is not None and int(r.keyframe_index) == self.clone_index:
+            assert r.T_kf_curr is not None and r.kf_covariance_6x6 is not None
+            ok = self.ukf.update_relative(r.T_kf_curr, r.kf_covariance_6x6, reclone=r.new_keyframe)
+        elif usable:
+            self.mismatched += 1
+            if r.new_keyframe:
+                self.ukf.clone()
+        # A failed frame keeps the clone: the odometry keeps its keyframe too.
+        if r.ok and r.new_keyframe:
+            self.clone_index = int(frame_index)
+        return ok
