@@ -45,7 +45,7 @@ from flightd.vo.estimator import RelativePose, RelativePoseEstimator
 from flightd.vo.flighteval import PAPER_FLIGHT_DEG, FlightEvalConfig, evaluate_flights
 from flightd.vo.flightsim import FlightConfig, FlightResult, fly_path
 from flightd.vo.imusim import imu_from_poses
-from flightd.vo.keyframe import KeyframeOdometry
+from flightd.vo.keyframe import KeyframeConfig, KeyframeOdometry
 from flightd.vo.longflight import LongFlightConfig
 from flightd.vo.poses import angle_errors_deg, relative_pose
 from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward, random_trajectory
@@ -114,6 +114,8 @@ def make_estimator(name: str) -> RelativePoseEstimator | str:
         return ClassicalOdometry()
     if name == "classical_kf":
         return KeyframeOdometry()
+    if name == "classical_kfmap":
+        return KeyframeOdometry(keyframe=KeyframeConfig(relocalise=True), name="classical_kfmap")
     if name in ("learned", "learned_no_aug"):
         return make_learned(name)
     if name in ("vbpet_mono", "deepvo_mono"):
