@@ -56,7 +56,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--estimators",
-        help="comma-separated subset of classical,learned,learned_no_aug,vbpet_mono,deepvo_mono,ukf",
+        help="comma-separated subset of classical,classical_kf,classical_kfmap,learned,learned_no_aug,"
+        "vbpet_mono,deepvo_mono,ukf (classical_kf: keyframe odometry; classical_kfmap: keyframes with "
+        "re-localisation on stored ones)",
+    )
+    ap.add_argument(
+        "--merge-into",
+        type=Path,
+        help="flight level only: evaluate the flights of --estimators (flown or read back from "
+        "<out>/flights), then replace / add those rows in this JSON's flight_level (other rows "
+        "kept), recompute its paper comparison and record which rows were recomputed",
     )
     ap.add_argument(
         "--out", type=Path, default=Path("out/vo"), help="output folder for the PNG (default out/vo)"
@@ -155,6 +164,64 @@ def fly_only(cfg: Any, indices: list[int], out_dir: Path) -> int:
     return 0
 
 
+def merge_flight_rows(cfg: Any, out_dir: Path, path: Path, argv: list[str]) -> int:
+    """Evaluate the flight level for cfg.estimators and merge its rows into the JSON at ``path``."""
+    import datetime
+    import subprocess
+
+    from flightd.vo.evaluate import make_estimator
+    from flightd.vo.flighteval import evaluate_flights, paper_comparison
+
+    if cfg.flights is None:
+        raise SystemExit("--merge-into needs the flight-level metric (drop --no-flights)")
+    ests = {}
+    for name in cfg.estimators:
+        if name != "ukf":
+            est = make_estimator(name)
+            if isinstance(est, str):
+                raise SystemExit(f"{name}: {est}")
+            ests[name] = est
+    new = evaluate_flights(cfg.flights, ests, out_dir)
+    doc = json.loads(path.read_text())
+    fl = doc["flight_level"]
+    for key in ("flights", "metric"):
+        if fl.get(key) != new.get(key):
+            raise SystemExit(f"flight_level.{key} differs from {path}'s: not like for like")
+    old_cfg = {k: v for k, v in fl["config"].items() if k != "fuse"}
+    new_cfg = {k: v for k, v in new["config"].items() if k != "fuse"}
+    if old_cfg != new_cfg:
+        raise SystemExit(f"flight_level.config differs from {path}'s: not like for like")
+    fl["rows"].update(new["rows"])
+    fl["comparison"] = paper_comparison(fl["rows"])
+    fl["config"]["fuse"] = sorted(set(fl["config"]["fuse"]) | set(new["config"]["fuse"]))
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    fl.setdefault("recomputed", []).append(
+        {
+            "rows": list(new["rows"]),
+            "utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "commit": commit,
+            "command": "python tools/evaluate_vo.py " + " ".join(argv),
+            "flight_wall_s": new["flight_wall_s"],
+        }
+    )
+    fl["flight_wall_s_recomputed"] = new["flight_wall_s"]
+    if "png" in new:
+        fl["png"] = new["png"]
+    doc["beats_paper_like_for_like"] = {
+        name: {"paper_row": c["like_for_like_paper_row"], "beats": c["beats_like_for_like"]}
+        for name, c in fl["comparison"].items()
+        if "beats_like_for_like" in c
+    }
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    print_table({"per_frame_pair": {"rows": {}}, "flight_level": fl}, sys.stdout)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import cv2
@@ -186,6 +253,10 @@ def main(argv: list[str] | None = None) -> int:
         cfg = replace(cfg, flight=replace(cfg.flight, side_m=args.side_m))
     if args.flight_runs:
         return fly_only(cfg, [int(i) for i in args.flight_runs.split(",")], args.out / "flights")
+    if args.merge_into:
+        return merge_flight_rows(
+            cfg, args.out / "flights", args.merge_into, sys.argv[1:] if argv is None else argv
+        )
     with tqdm(total=progress_total(cfg), desc="frames", file=sys.stderr, unit="f") as bar:
         res = run_evaluation(cfg, None if args.no_plot else args.out, progress=bar.update)
     if args.json:

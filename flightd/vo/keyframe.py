@@ -77,10 +77,10 @@ class KeyframeConfig:
     # from the stored keyframe: the drift since then is dropped instead of carried on.
     relocalise: bool = False
     map_size: int = 600
-    map_spacing_m: float = 0.15
-    map_spacing_deg: float = 8.0
-    reloc_m: float = 0.15
-    reloc_deg: float = 6.0
+    map_spacing_m: float = 0.1
+    map_spacing_deg: float = 5.0
+    reloc_m: float = 0.3
+    reloc_deg: float = 10.0
     reloc_min_age_frames: int = 150  # 20 s at 7.5 fps: a revisit, not the recent chain
     # Snaps in a row would re-use the same stored pose (and its error) every frame; a filter fusing
     # them as independent would become overconfident in it, so snaps are this far apart.
