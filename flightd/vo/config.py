@@ -15,8 +15,9 @@ class VisionOdometryConfig:
     enabled: bool = param(False, doc="run vision odometry and send it to the autopilot (GPS-denied flight)")
     estimator: str = param(
         "classical",
-        doc="frame-to-frame motion: classical (features + PnP) or learned (ONNX)",
-        choices=("classical", "learned"),
+        doc="motion estimate: classical (features + PnP, frame to frame), classical_kf (features + PnP "
+        "against a retained keyframe: error grows per keyframe, not per frame) or learned (ONNX)",
+        choices=("classical", "classical_kf", "learned"),
     )
     model_path: str = param("", doc="learned: the ONNX model (default: flightd/models/vo_net.onnx)")
     send: str = param(

@@ -18,7 +18,9 @@ learned model's training rooms 1000+ and validation rooms 9000+), ``random_traje
 Kinect-like depth noise (1.5 mm at 1 m, 2 % dropouts, as the learned model was trained with).
 Frames are rendered once and streamed through every estimator, so all see the same pairs.
 
-Estimators: ``classical`` (GFTT + KLT + PnP), ``learned`` / ``learned_no_aug`` (the RGB-D VbPET-style
+Estimators: ``classical`` (GFTT + KLT + PnP, frame to frame), ``classical_kf`` (the same against a
+retained keyframe, ``flightd.vo.keyframe``; ``classical_kfmap`` adds re-localisation on stored
+keyframes and is only run when asked for), ``learned`` / ``learned_no_aug`` (the RGB-D VbPET-style
 network, when present), ``vbpet_mono`` / ``deepvo_mono`` (monocular RGB networks, ``flightd.vo.mono``,
 when present), ``ukf`` (``VisualInertialUkf`` fusing a simulated 200 Hz IMU, noisy and biased, derived
 from the true trajectory, with the classical odometry; its relative pose is the fused motion between
@@ -126,7 +128,7 @@ def make_estimator(name: str) -> RelativePoseEstimator | str:
         except Exception as exc:  # no model file, bad sidecar, onnxruntime refusing the graph
             return f"{type(exc).__name__}: {exc}"
         return est
-    raise ValueError(f"unknown estimator {name!r}; known: {ALL_ESTIMATORS}")
+    raise ValueError(f"unknown estimator {name!r}; known: {ALL_ESTIMATORS} and classical_kfmap")
 
 
 def make_learned(name: str) -> RelativePoseEstimator | str:

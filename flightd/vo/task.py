@@ -259,6 +259,10 @@ def make_vision_odometry(cfg: VisionOdometryConfig, bus: Bus, link: Any) -> Visi
         from flightd.vo.learned import LearnedOdometry
 
         est = LearnedOdometry(cfg.model_path) if cfg.model_path else LearnedOdometry()
+    elif cfg.estimator == "classical_kf":
+        from flightd.vo.keyframe import KeyframeOdometry
+
+        est = KeyframeOdometry()
     else:
         from flightd.vo.classical import ClassicalOdometry
 

@@ -13,6 +13,9 @@ autopilot aligns its local frame to this one (PX4 EKF2 does that with EV in MAV_
 
 Fusion "ukf" (flightd.vo.ukf.VisualInertialUkf, stochastic cloning): the IMU propagates the state
 to each frame's time; the relative camera motion between the previous and this frame updates it.
+With a keyframe odometry (``keyframe.KeyframeOdometry``, estimator ``classical_kf``) the clone
+is held at the keyframe instead (``ukf.KeyframeFusion``): each frame's pose against the keyframe
+updates the filter, so the error grows per keyframe switch instead of per frame.
 A frame without a usable motion estimate propagates on the IMU only; after `max_failures` such
 frames in a row, or any non-finite state, the filter restarts from its last finite pose with wide
 covariance and `reset_counter` grows (what ODOMETRY.reset_counter tells the autopilot). Fusion
@@ -36,7 +39,7 @@ from flightd.msgs import Imu, Quat, RgbdCapture, Vec3
 from flightd.vo.dataset import Intrinsics, RgbdFrame
 from flightd.vo.estimator import RelativePoseEstimator
 from flightd.vo.poses import matrix_to_quat, quat_to_matrix
-from flightd.vo.ukf import T_BODY_CAM_FORWARD, ImuNoise, VisualInertialUkf
+from flightd.vo.ukf import T_BODY_CAM_FORWARD, ImuNoise, KeyframeFusion, VisualInertialUkf
 
 F64 = NDArray[np.float64]
 
@@ -88,6 +91,7 @@ class VioCore:
         )
         self.max_failures = max_failures
         self.ukf: VisualInertialUkf | None = None
+        self._kf_fusion: KeyframeFusion | None = None  # keyframe odometry: clone held at the keyframe
         self._imu: collections.deque[Imu] = collections.deque()
         self._last_imu: Imu | None = None
         self._t_state = math.nan
@@ -154,6 +158,7 @@ class VioCore:
         if not self.started:
             if not self._start(cap.t_s, None):
                 return None
+            self._keyframe_start(frame.index)
             self._prev, self._prev_t_s = frame, cap.t_s
             return self._output(cap.t_s, vo_ok=False)
         if cap.t_s <= self._prev_t_s:
@@ -172,7 +177,13 @@ class VioCore:
         if self.fusion == "ukf":
             assert self.ukf is not None
             self._advance(cap.t_s)
-            if usable:
+            if self._kf_fusion is not None:
+                fused = self._kf_fusion.update(frame.index, r) if usable else None
+                accepted = fused is True
+                if fused is False:
+                    self.ukf_rejected += 1
+                    self.last_reason = "update gated out"
+            elif usable:
                 assert r.covariance_6x6 is not None
                 accepted = self.ukf.update_relative(r.T_prev_curr, r.covariance_6x6)
                 if not accepted:
@@ -194,6 +205,7 @@ class VioCore:
         out = self._output(cap.t_s, vo_ok=accepted)
         if out is None or self._consecutive_fail >= self.max_failures:
             self._restart(cap.t_s)
+            self._keyframe_start(frame.index)  # the estimator restarts with this frame as keyframe
             out = self._output(cap.t_s, vo_ok=False) if out is not None else None
         return out
 
@@ -245,6 +257,13 @@ class VioCore:
         self._consecutive_fail = 0
         self.estimator.reset()
         return True
+
+    def _keyframe_start(self, frame_index: int) -> None:
+        if self.fusion == "ukf" and self.ukf is not None and getattr(self.estimator, "keyframes", False):
+            self._kf_fusion = KeyframeFusion(self.ukf)
+            self._kf_fusion.start(frame_index)
+        else:
+            self._kf_fusion = None
 
     def _restart(self, t_s: float) -> None:
         self.restarts += 1

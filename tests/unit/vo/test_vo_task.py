@@ -12,6 +12,7 @@ from flightd.link.codec import MavCodec
 from flightd.msgs import Imu, RgbdCapture
 from flightd.vo.classical import ClassicalOdometry
 from flightd.vo.imusim import imu_from_poses
+from flightd.vo.keyframe import KeyframeOdometry
 from flightd.vo.poses import quat_from_euler
 from flightd.vo.synth import RoomScene, T_body_cam_forward, T_world_cam_from_body
 from flightd.vo.task import (
@@ -102,10 +103,11 @@ def flight(n: int = 31, fps: float = 30.0):
     return T @ np.linalg.inv(T_body_cam_forward())  # T_world_body
 
 
-def test_core_tracks_a_rendered_flight_with_its_imu(scene):
+@pytest.mark.parametrize("keyframes", [False, True], ids=["frame_to_frame", "keyframe"])
+def test_core_tracks_a_rendered_flight_with_its_imu(scene, keyframes):
     T_wb = flight()
     imu = imu_from_poses(T_wb, 30.0, 200.0, np.random.default_rng(1))
-    core = VioCore(ClassicalOdometry())
+    core = VioCore(KeyframeOdometry() if keyframes else ClassicalOdometry())
     core.set_pose_hint(0.0, tuple(T_wb[0, :3, 3]), tuple(imu.v_world_mps[0]), (1.0, 0.0, 0.0, 0.0))
     i_imu = 0
     outs = []
@@ -125,6 +127,10 @@ def test_core_tracks_a_rendered_flight_with_its_imu(scene):
     assert last.v_mps[0] == pytest.approx(0.3, abs=0.05)
     assert core.vo_ok >= 28 and core.restarts == 0 and last.reset_counter == 0
     assert all(np.all(np.isfinite(o.pose_cov_6x6)) for o in outs)
+    if keyframes:
+        # Measured against keyframes, fused with the clone held at the keyframe.
+        assert core._kf_fusion is not None and core._kf_fusion.mismatched == 0
+        assert core.estimator.switches < 10  # type: ignore[attr-defined]
 
 
 def test_core_waits_for_the_attitude_then_restarts_after_failures(scene):
