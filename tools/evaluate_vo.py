@@ -185,12 +185,13 @@ def merge_flight_rows(cfg: Any, out_dir: Path, path: Path, argv: list[str]) -> i
     doc = json.loads(path.read_text())
     fl = doc["flight_level"]
     for key in ("flights", "metric"):
-        if fl.get(key) != new.get(key):
+        if fl.get(key) != json.loads(json.dumps(new.get(key))):
             raise SystemExit(f"flight_level.{key} differs from {path}'s: not like for like")
     old_cfg = {k: v for k, v in fl["config"].items() if k != "fuse"}
-    new_cfg = {k: v for k, v in new["config"].items() if k != "fuse"}
+    new_cfg = json.loads(json.dumps({k: v for k, v in new["config"].items() if k != "fuse"}))
     if old_cfg != new_cfg:
-        raise SystemExit(f"flight_level.config differs from {path}'s: not like for like")
+        diff = sorted(k for k in old_cfg.keys() | new_cfg.keys() if old_cfg.get(k) != new_cfg.get(k))
+        raise SystemExit(f"flight_level.config differs from {path}'s in {diff}: not like for like")
     fl["rows"].update(new["rows"])
     fl["comparison"] = paper_comparison(fl["rows"])
     fl["config"]["fuse"] = sorted(set(fl["config"]["fuse"]) | set(new["config"]["fuse"]))
@@ -217,7 +218,7 @@ def merge_flight_rows(cfg: Any, out_dir: Path, path: Path, argv: list[str]) -> i
         for name, c in fl["comparison"].items()
         if "beats_like_for_like" in c
     }
-    path.write_text(json.dumps(doc, indent=2) + "\n")
+    path.write_text(json.dumps(doc) + "\n")
     print_table({"per_frame_pair": {"rows": {}}, "flight_level": fl}, sys.stdout)
     return 0
 

@@ -5,8 +5,10 @@ UKF's keyframe measurement (clone held at the keyframe) on a hand-computed case.
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -285,3 +287,65 @@ def test_ukf_relocalisation_is_an_absolute_update_on_the_stored_keyframe_pose() 
     expected = yaw_prior - yaw_prior * var_now / (var_now + var_kf)
     assert 0.3 * yaw_prior < expected < 0.7 * yaw_prior
     assert _yaw_deg(ukf.state().T_world_body) == pytest.approx(expected, abs=0.01)
+
+
+# -- evaluate_vo --merge-into ---------------------------------------------------------------------
+
+
+def test_merge_into_replaces_only_the_recomputed_rows(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from flightd.vo import flighteval
+    from flightd.vo.evaluate import EvalConfig
+
+    from ..tool_loader import load_tool
+
+    tool = load_tool("evaluate_vo", "evaluate_vo_merge_test")
+
+    def row(y: float) -> dict:
+        return {
+            "roll_deg": 0.05,
+            "pitch_deg": 0.06,
+            "yaw_deg": y,
+            "evo": {"ate_rmse_m": None, "rpe_1m_trans_rmse_m": None},
+            "ms_per_frame": 1.0,
+        }
+
+    common = {"n_flights": 1, "duration_s": 600.0, "camera_fps_evaluated": 7.5, "imu_rate_hz": 75.0}
+    base = {
+        "metric": "m",
+        "flights": [{"index": 0}],
+        "config": {**common, "fuse": ["classical"], "flight": {"segment_len_m": [0.8, 3.0]}},
+        "rows": {"classical": row(0.9), "ukf_classical": row(0.7), "imu_only": row(10.0)},
+    }
+    base["comparison"] = flighteval.paper_comparison(base["rows"])
+    doc_path = tmp_path / "vo_eval.json"
+    doc_path.write_text(json.dumps({"flight_level": base, "beats_paper_like_for_like": {}}))
+    new = {
+        "metric": "m",
+        "flights": [{"index": 0}],
+        # tuples as the evaluation builds them; the JSON holds lists: still the same configuration
+        "config": {**common, "fuse": ["classical_kf"], "flight": {"segment_len_m": (0.8, 3.0)}},
+        "rows": {"classical_kf": row(0.5), "ukf_classical_kf": row(0.3)},
+        "flight_wall_s": [1.0],
+    }
+    monkeypatch.setattr(flighteval, "evaluate_flights", lambda *a, **k: new)
+    cfg = replace(EvalConfig(), estimators=("classical_kf",))
+    assert tool.merge_flight_rows(cfg, tmp_path, doc_path, ["--merge-into", str(doc_path)]) == 0
+    doc = json.loads(doc_path.read_text())
+    fl = doc["flight_level"]
+    assert set(fl["rows"]) == {"classical", "ukf_classical", "imu_only", "classical_kf", "ukf_classical_kf"}
+    assert fl["rows"]["classical"]["yaw_deg"] == 0.9  # kept
+    assert fl["recomputed"][-1]["rows"] == ["classical_kf", "ukf_classical_kf"]
+    # The beats flag only on like-for-like rows (the UKF rows, against paper_ukf 0.19 / 0.34 / 0.47).
+    assert doc["beats_paper_like_for_like"] == {
+        "ukf_classical": {"paper_row": "paper_ukf", "beats": False},
+        "ukf_classical_kf": {"paper_row": "paper_ukf", "beats": True},
+    }
+    assert "beats_like_for_like" not in fl["comparison"]["classical_kf"]
+    # Another configuration is not like for like: refused, the file unchanged.
+    monkeypatch.setattr(flighteval, "evaluate_flights", lambda *a, **k: {**new, "config": {"n_flights": 2}})
+    before = doc_path.read_text()
+    with pytest.raises(SystemExit, match="not like for like"):
+        tool.merge_flight_rows(cfg, tmp_path, doc_path, [])
+    assert doc_path.read_text() == before
