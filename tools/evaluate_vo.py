@@ -56,9 +56,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--estimators",
-        help="comma-separated subset of classical,classical_kf,classical_kfmap,learned,learned_no_aug,"
-        "vbpet_mono,deepvo_mono,ukf (classical_kf: keyframe odometry; classical_kfmap: keyframes with "
-        "re-localisation on stored ones)",
+        help="comma-separated subset of classical,classical_kf,learned,learned_no_aug,vbpet_mono,"
+        "deepvo_mono,ukf (classical_kf: the classical odometry against retained keyframes)",
     )
     ap.add_argument(
         "--merge-into",

@@ -41,7 +41,6 @@ class RelativePose:
     T_kf_curr, kf_covariance_6x6: the measured pose of the current camera in that keyframe's camera
         frame and its covariance (same conventions as ``T_prev_curr`` / ``covariance_6x6``).
     new_keyframe: the current frame is the keyframe of the frames that follow.
-    relocalised: the keyframe is an earlier stored one (a revisit), not the current keyframe.
     """
 
     T_prev_curr: np.ndarray
@@ -54,7 +53,6 @@ class RelativePose:
     T_kf_curr: np.ndarray | None = None
     kf_covariance_6x6: np.ndarray | None = None
     new_keyframe: bool = False
-    relocalised: bool = False
 
 
 def failed_pose(reason: str, inliers: int = 0) -> RelativePose:

@@ -19,8 +19,7 @@ Kinect-like depth noise (1.5 mm at 1 m, 2 % dropouts, as the learned model was t
 Frames are rendered once and streamed through every estimator, so all see the same pairs.
 
 Estimators: ``classical`` (GFTT + KLT + PnP, frame to frame), ``classical_kf`` (the same against a
-retained keyframe, ``flightd.vo.keyframe``; ``classical_kfmap`` adds re-localisation on stored
-keyframes and is only run when asked for), ``learned`` / ``learned_no_aug`` (the RGB-D VbPET-style
+retained keyframe, ``flightd.vo.keyframe``), ``learned`` / ``learned_no_aug`` (the RGB-D VbPET-style
 network, when present), ``vbpet_mono`` / ``deepvo_mono`` (monocular RGB networks, ``flightd.vo.mono``,
 when present), ``ukf`` (``VisualInertialUkf`` fusing a simulated 200 Hz IMU, noisy and biased, derived
 from the true trajectory, with the classical odometry; its relative pose is the fused motion between
@@ -47,7 +46,7 @@ from flightd.vo.estimator import RelativePose, RelativePoseEstimator
 from flightd.vo.flighteval import PAPER_FLIGHT_DEG, FlightEvalConfig, evaluate_flights
 from flightd.vo.flightsim import FlightConfig, FlightResult, fly_path
 from flightd.vo.imusim import imu_from_poses
-from flightd.vo.keyframe import KeyframeConfig, KeyframeOdometry
+from flightd.vo.keyframe import KeyframeOdometry
 from flightd.vo.longflight import LongFlightConfig
 from flightd.vo.poses import angle_errors_deg, relative_pose
 from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward, random_trajectory
@@ -116,8 +115,6 @@ def make_estimator(name: str) -> RelativePoseEstimator | str:
         return ClassicalOdometry()
     if name == "classical_kf":
         return KeyframeOdometry()
-    if name == "classical_kfmap":
-        return KeyframeOdometry(keyframe=KeyframeConfig(relocalise=True), name="classical_kfmap")
     if name in ("learned", "learned_no_aug"):
         return make_learned(name)
     if name in ("vbpet_mono", "deepvo_mono"):
@@ -128,7 +125,7 @@ def make_estimator(name: str) -> RelativePoseEstimator | str:
         except Exception as exc:  # no model file, bad sidecar, onnxruntime refusing the graph
             return f"{type(exc).__name__}: {exc}"
         return est
-    raise ValueError(f"unknown estimator {name!r}; known: {ALL_ESTIMATORS} and classical_kfmap")
+    raise ValueError(f"unknown estimator {name!r}; known: {ALL_ESTIMATORS}")
 
 
 def make_learned(name: str) -> RelativePoseEstimator | str:

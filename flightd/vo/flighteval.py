@@ -75,10 +75,6 @@ _T_CB = np.linalg.inv(_T_BC)
 ROW_INPUTS = {
     "classical": ("RGB + sensor depth (features + PnP, frame to frame), no IMU", None),
     "classical_kf": ("RGB + sensor depth (features + PnP against keyframes), no IMU", None),
-    "classical_kfmap": (
-        "RGB + sensor depth (features + PnP against keyframes, re-localised on stored ones), no IMU",
-        None,
-    ),
     "learned": ("RGB + sensor depth (VbPET-style RGB-D network), no IMU", None),
     "learned_no_aug": ("RGB + sensor depth (VbPET-style RGB-D network, no augmentation), no IMU", None),
     "vbpet_mono": ("monocular RGB (VbPET-style: ACMix + 4/2/1 SPP), no IMU", "paper_vbpet"),

@@ -69,26 +69,6 @@ class KeyframeConfig:
     # grew in one frame by more than this times what one fresh frame pair has (its first
     # measurement): from then on, chaining one more pair would add less error. 0 disables.
     max_variance_growth: float = 1.0
-    # Re-localisation ("snap to a stored keyframe"): keyframes are kept in a small map (at most
-    # map_size, the earliest, each at least map_spacing_m or map_spacing_deg from the others); when
-    # the odometry's own pose estimate comes within reloc_m and reloc_deg of one stored at least
-    # reloc_min_age_frames earlier, the frame is measured against it and, when that measurement is
-    # well supported and agrees with the prediction to reloc_max_correction_*, the pose is taken
-    # from the stored keyframe: the drift since then is dropped instead of carried on.
-    relocalise: bool = False
-    map_size: int = 600
-    map_spacing_m: float = 0.1
-    map_spacing_deg: float = 5.0
-    reloc_m: float = 0.3
-    reloc_deg: float = 10.0
-    reloc_min_age_frames: int = 150  # 20 s at 7.5 fps: a revisit, not the recent chain
-    # Snaps in a row would re-use the same stored pose (and its error) every frame; a filter fusing
-    # them as independent would become overconfident in it, so snaps are this far apart.
-    reloc_min_interval_frames: int = 30
-    reloc_min_inliers: int = 150
-    reloc_max_var_ratio: float = 4.0  # rotation variance <= this x the stored keyframe's first pair's
-    reloc_max_correction_deg: float = 3.0
-    reloc_max_correction_m: float = 0.2
 
 
 def switch_reason(
@@ -126,27 +106,13 @@ def switch_reason(
     return ""
 
 
-@dataclass
-class _Stored:
-    kf: _Keyframe
-    T_odom: np.ndarray  # the keyframe's pose in the odometry frame (its first frame's camera)
-    var_first: float
-
-
 class KeyframeOdometry(ClassicalOdometry):
     """GFTT + KLT + PnP against a retained keyframe (a ``RelativePoseEstimator``, see the module)."""
 
     name = "classical_kf"
     keyframes = True  # consumers feed kf measurements to the UKF (ukf.KeyframeFusion)
 
-    def __init__(
-        self,
-        config: ClassicalConfig | None = None,
-        keyframe: KeyframeConfig | None = None,
-        *,
-        name: str = "classical_kf",
-    ) -> None:
-        self.name = name
+    def __init__(self, config: ClassicalConfig | None = None, keyframe: KeyframeConfig | None = None) -> None:
         self.step_config = config or ClassicalConfig()
         # The per-frame plausibility limits apply to the step between frames (checked here); the
         # pose against the keyframe may legitimately be larger.
@@ -154,8 +120,6 @@ class KeyframeOdometry(ClassicalOdometry):
         self.keyframe_config = keyframe or KeyframeConfig()
         self.switches = 0  # keyframes taken after a good measurement
         self.reanchors = 0  # keyframe lost: the previous frame became the keyframe
-        self.relocalisations = 0  # poses taken from a stored keyframe
-        self.reloc_tries = 0
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -167,9 +131,6 @@ class KeyframeOdometry(ClassicalOdometry):
         self._T_kf_prev = np.eye(4)  # the last output's pose in the keyframe (what the consumer holds)
         self._cov_kf_prev = np.zeros((6, 6))
         self._step: np.ndarray | None = None  # last T_prev_curr, for the constant-velocity seed
-        self._T_odom_kf = np.eye(4)  # the keyframe's pose in the odometry frame
-        self._map: list[_Stored] = []
-        self._last_reloc = -(10**9)
 
     def reset(self) -> None:
         super().reset()
@@ -205,7 +166,6 @@ class KeyframeOdometry(ClassicalOdometry):
         if not follows:  # first call, or the caller skipped frames: prev is the keyframe
             self._reset_state()
             self._kf = self._keyframe(prev, intrinsics, None)
-            self._store(self._kf, np.eye(4))
         assert self._kf is not None
         curr_gray = self._gray(curr)
         kf = self._kf
@@ -257,25 +217,11 @@ class KeyframeOdometry(ClassicalOdometry):
                 (self._var_first, var_prev, var_now),
             )
         kf_index = kf.index
-        T_odom_prev = self._T_odom_kf @ T_kf_prev
-        T_odom_curr = self._T_odom_kf @ T_kf_curr
-        if self._age_first_var_pending():
-            self._map[-1].var_first = self._var_first
-        reloc = self._relocalise(curr_gray, intrinsics, T_odom_curr, int(curr.index))
-        if reloc is not None:
-            stored, T_kf_curr, cov_kf_curr = reloc
-            kf_index = stored.kf.index
-            T_odom_curr = stored.T_odom @ T_kf_curr
-            T_step = _inv(T_odom_prev) @ T_odom_curr  # the drift since the stored keyframe drops out
-            why_switch = "relocalised"  # continue against curr, whose pose is now the snapped one
-            self.relocalisations += 1
         if why_switch:
             self._kf = self._keyframe(curr, intrinsics, curr_gray)
             self._kf_age = 0
             self._T_kf_prev, self._cov_kf_prev = np.eye(4), np.zeros((6, 6))
-            self._T_odom_kf = T_odom_curr
-            self.switches += 0 if lost or reloc is not None else 1
-            self._store(self._kf, T_odom_curr)
+            self.switches += 0 if lost else 1
         else:
             self._T_kf_prev, self._cov_kf_prev = T_kf_curr, cov_kf_curr
         self._step = T_step
@@ -296,68 +242,7 @@ class KeyframeOdometry(ClassicalOdometry):
             T_kf_curr=T_kf_curr.copy(),
             kf_covariance_6x6=cov_kf_curr.copy(),
             new_keyframe=bool(why_switch),
-            relocalised=reloc is not None,
         )
-
-    # -- map of stored keyframes (re-localisation) ----------------------------------------------
-
-    def _age_first_var_pending(self) -> bool:
-        # The stored keyframe's first-pair variance is known one frame after it was stored.
-        return bool(self._map) and self._map[-1].kf is self._kf and self._kf_age == 1
-
-    def _store(self, kf: _Keyframe, T_odom: np.ndarray) -> None:
-        c = self.keyframe_config
-        if not c.relocalise or len(self._map) >= c.map_size:
-            return
-        for s in self._map:
-            T = _inv(s.T_odom) @ T_odom
-            if (
-                float(np.linalg.norm(T[:3, 3])) < c.map_spacing_m
-                and math.degrees(float(np.linalg.norm(rotvec_from_matrix(T[:3, :3])))) < c.map_spacing_deg
-            ):
-                return  # the map already has this view
-        self._map.append(_Stored(kf, T_odom.copy(), 0.0))
-
-    def _relocalise(
-        self, curr_gray: np.ndarray, intrinsics: Intrinsics, T_odom_curr: np.ndarray, index: int
-    ) -> tuple[_Stored, np.ndarray, np.ndarray] | None:
-        """The stored keyframe nearest the predicted pose and curr's measured pose in it, or None."""
-        c = self.keyframe_config
-        if not c.relocalise or not self._map or index - self._last_reloc < c.reloc_min_interval_frames:
-            return None
-        # Every stored keyframe's predicted pose of curr at once: T_pred = T_odom_sᵀ T_odom_curr.
-        idx = np.array([st.kf.index for st in self._map])
-        var = np.array([st.var_first for st in self._map])
-        R_s = np.stack([st.T_odom[:3, :3] for st in self._map])
-        t_s = np.stack([st.T_odom[:3, 3] for st in self._map])
-        R_p = np.einsum("nji,jk->nik", R_s, T_odom_curr[:3, :3])
-        t_p = np.einsum("nji,nj->ni", R_s, T_odom_curr[:3, 3] - t_s)
-        d = np.linalg.norm(t_p, axis=1)
-        cos = np.clip(0.5 * (np.trace(R_p, axis1=1, axis2=2) - 1.0), -1.0, 1.0)
-        a = np.degrees(np.arccos(cos))
-        ok = (index - idx >= c.reloc_min_age_frames) & (var > 0.0) & (d < c.reloc_m) & (a < c.reloc_deg)
-        if not np.any(ok):
-            return None
-        j = int(np.argmin(np.where(ok, d / c.reloc_m + a / c.reloc_deg, np.inf)))
-        s = self._map[j]
-        T_pred = np.eye(4)
-        T_pred[:3, :3] = R_p[j]
-        T_pred[:3, 3] = t_p[j]
-        self.reloc_tries += 1
-        r = self._measure(s.kf, curr_gray, intrinsics, T_pred)
-        if not r.ok or r.covariance_6x6 is None or r.inliers < c.reloc_min_inliers:
-            return None
-        if float(np.trace(r.covariance_6x6[3:, 3:])) > c.reloc_max_var_ratio * s.var_first:
-            return None
-        corr = _inv(T_pred) @ r.T_prev_curr  # what the snap changes: the drift, small or wrong
-        if (
-            float(np.linalg.norm(corr[:3, 3])) > c.reloc_max_correction_m
-            or math.degrees(float(np.linalg.norm(rotvec_from_matrix(corr[:3, :3]))))
-            > c.reloc_max_correction_deg
-        ):
-            return None
-        self._last_reloc = index
-        return s, r.T_prev_curr, r.covariance_6x6
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

@@ -534,22 +534,6 @@ class VisualInertialUkf:
             T_world_body=T,
         )
 
-    def cam_pose_covariance(self) -> F64:
-        """6x6 covariance of T_world_cam: (position in world [m²], left rotation vector in world)."""
-        s = self.state()
-        R = s.T_world_body[:3, :3]
-        # p_cam = p + R exp(δθ) t_bc ≈ p + R t_bc - R [t_bc]x δθ;  R_wc = exp(R δθ) R_wc.
-        t = self._t_bc
-        skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-        J = np.zeros((6, 6))
-        J[:3, :3] = np.eye(3)
-        J[:3, 3:] = -R @ skew
-        J[3:, 3:] = R
-        P = s.covariance_15x15
-        sub = np.block([[P[0:3, 0:3], P[0:3, 6:9]], [P[6:9, 0:3], P[6:9, 6:9]]])
-        C = J @ sub @ J.T
-        return np.asarray(0.5 * (C + C.T), dtype=np.float64)
-
     def T_world_cam(self) -> F64:
         s = self.state()
         return s.T_world_body @ self.T_body_cam
@@ -573,57 +557,24 @@ class KeyframeFusion:
     measured k frames after its keyframe has about the error of one frame pair while k stays small
     (``keyframe.KeyframeConfig``), so the double counting is small against the IMU noise between
     frames.
-
-    Re-localisation (``relocalised``: measured against a keyframe stored long before, a revisit):
-    an absolute camera pose update z = T_world_kf T_kf_curr with the keyframe's pose and covariance
-    as the filter had them when it was the keyframe, noise = its covariance + the measurement's
-    (both in world axes). The current error also contains the stored keyframe's error; treating
-    them as independent counts that error twice in the innovation covariance, the conservative side.
     """
-
-    MAX_STORED = 20_000  # keyframe poses kept for re-localisation (~8 MB)
 
     def __init__(self, ukf: VisualInertialUkf) -> None:
         self.ukf = ukf
         self.clone_index: int | None = None  # frame index the clone holds
         self.mismatched = 0  # results against a keyframe the clone does not hold (IMU only)
-        self.relocalised = 0
-        self._stored: dict[int, tuple[F64, F64]] = {}  # keyframe index -> (T_world_cam, its covariance)
-
-    def _keep(self, frame_index: int) -> None:
-        if len(self._stored) < self.MAX_STORED:
-            self._stored[int(frame_index)] = (self.ukf.T_world_cam(), self.ukf.cam_pose_covariance())
 
     def start(self, frame_index: int) -> None:
         """The filter was (re)started at this frame: the clone holds it (the first keyframe)."""
         self.ukf.clone()
         self.clone_index = int(frame_index)
-        self._keep(frame_index)
 
     def update(self, frame_index: int, r: RelativePose) -> bool | None:
         """Fuse this frame's result (after the IMU propagation to its time). None: no usable
         measurement (IMU only); False: gated out; True: fused."""
         usable = r.ok and r.T_kf_curr is not None and r.kf_covariance_6x6 is not None
         ok: bool | None = None
-        stored = None if r.keyframe_index is None else self._stored.get(int(r.keyframe_index))
-        if usable and r.relocalised and stored is not None:
-            assert r.T_kf_curr is not None and r.kf_covariance_6x6 is not None
-            T_kf, C_kf = stored
-            G = np.zeros((6, 6))
-            G[:3, :3] = T_kf[:3, :3]
-            G[3:, 3:] = T_kf[:3, :3]
-            # Position: t = t_kf + R_kf t_m also moves by the keyframe's rotation error x (R_kf t_m).
-            lever = T_kf[:3, :3] @ r.T_kf_curr[:3, 3]
-            A = np.eye(6)
-            A[:3, 3:] = -np.array(
-                [[0.0, -lever[2], lever[1]], [lever[2], 0.0, -lever[0]], [-lever[1], lever[0], 0.0]]
-            )
-            C = G @ r.kf_covariance_6x6 @ G.T + A @ C_kf @ A.T
-            ok = self.ukf.update_pose(T_kf @ r.T_kf_curr, 0.5 * (C + C.T), frame="cam")
-            self.relocalised += 1
-            if r.new_keyframe:
-                self.ukf.clone()
-        elif usable and r.keyframe_index is not None and int(r.keyframe_index) == self.clone_index:
+        if usable and r.keyframe_index is not None and int(r.keyframe_index) == self.clone_index:
             assert r.T_kf_curr is not None and r.kf_covariance_6x6 is not None
             ok = self.ukf.update_relative(r.T_kf_curr, r.kf_covariance_6x6, reclone=r.new_keyframe)
         elif usable:
@@ -633,5 +584,4 @@ class KeyframeFusion:
         # A failed frame keeps the clone: the odometry keeps its keyframe too.
         if r.ok and r.new_keyframe:
             self.clone_index = int(frame_index)
-            self._keep(frame_index)
         return ok

@@ -1,6 +1,7 @@
 """Keyframe classical odometry: the switch rule, bounded error while hovering (against the
 frame-to-frame odometry's growing one), consistency of the chained output, losing a frame, and the
-UKF's keyframe measurement (clone held at the keyframe) on a hand-computed case."""
+UKF's keyframe measurement (clone held at the keyframe) on a hand-computed case, and the
+evaluation tool's merge of recomputed rows."""
 
 from __future__ import annotations
 
@@ -210,83 +211,6 @@ def test_ukf_keyframe_measurements_refer_to_the_keyframe_not_the_previous_frame(
     r4 = _rel(0.1)
     assert fusion.update(4, RelativePose(**{**r4.__dict__, "keyframe_index": 3})) is True
     assert _yaw_deg(ukf.state().T_world_body) == pytest.approx(0.3, abs=0.015)
-
-
-# -- re-localisation on a stored keyframe ---------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def out_and_back() -> list[RgbdFrame]:
-    """Pan 45 deg out and back at 15 deg/s (7.5 fps) while sliding 0.3 m out and back."""
-    scene = RoomScene(30_001, size_m=(8.0, 6.0, 3.0))
-    p0 = 0.5 * (scene.room_min_m + scene.room_max_m)
-    frames = []
-    n_out = 22
-    for k in range(2 * n_out + 1):
-        s = k / n_out if k <= n_out else 2.0 - k / n_out
-        p = p0 + np.array([0.0, 0.3 * s, 0.0])
-        T = T_world_cam_from_body(p, 0.0, 0.0, 0.4 + math.radians(45.0 * s))
-        color, depth = scene.render(T, INTR, depth_noise=DepthNoise(seed=5, sigma_mm_at_1m=1.5), noise_key=k)
-        frames.append(RgbdFrame(k, color, depth, T))
-    return frames
-
-
-def test_returning_to_a_stored_view_snaps_to_its_keyframe(out_and_back: list[RgbdFrame]) -> None:
-    # Given a flight out and back, When the map odometry sees the start view again, Then it measures
-    # against the stored first keyframe and its final pose error is one measurement's, below the
-    # error the plain keyframe odometry carries back from the switches on the way.
-    kcfg = KeyframeConfig(
-        max_age_frames=3, relocalise=True, reloc_min_age_frames=15, reloc_min_interval_frames=4
-    )
-    mapped = KeyframeOdometry(keyframe=kcfg, name="classical_kfmap")
-    plain = KeyframeOdometry(keyframe=replace(kcfg, relocalise=False))
-    poses_m, results_m = _chain(mapped, out_and_back)
-    poses_p, _ = _chain(plain, out_and_back)
-    assert mapped.relocalisations >= 1 and plain.relocalisations == 0
-    snaps = [r for r in results_m if r.relocalised]
-    assert all(r.new_keyframe for r in snaps)
-    # Back at the start, the last snap is on one of the first keyframes.
-    assert snaps[-1].keyframe_index is not None and snaps[-1].keyframe_index <= 3
-    snapped_at = [k for k, r in enumerate(results_m, start=1) if r.relocalised]
-    assert np.all(np.diff(snapped_at) >= kcfg.reloc_min_interval_frames)
-
-    def err(T: np.ndarray) -> float:
-        return _rot_deg(relative_pose(out_and_back[-1].T_world_cam, T))
-
-    assert err(poses_m[-1]) < 0.03, err(poses_m[-1])
-    assert err(poses_m[-1]) < 0.5 * err(poses_p[-1]), (err(poses_m[-1]), err(poses_p[-1]))
-
-
-def test_ukf_relocalisation_is_an_absolute_update_on_the_stored_keyframe_pose() -> None:
-    # Stored keyframe 0 at yaw 0; the filter has drifted to a 0.3 deg yaw by frame 2 (the clone
-    # at keyframe 1 measured it). A re-localised measurement of identity against keyframe 0 pulls
-    # the yaw back towards 0 and re-clones at the frame.
-    ukf = VisualInertialUkf(T_BODY_CAM_FORWARD)
-    ukf.initialize(np.eye(4), np.zeros(3))
-    fusion = KeyframeFusion(ukf)
-    fusion.start(0)
-    var_kf = ukf.cam_pose_covariance()[5, 5]  # world z rotation: yaw
-    dt = 1.0 / 75.0
-    acc = np.array([0.0, 0.0, -9.80665])
-    for _ in range(10):
-        ukf.predict_imu(np.zeros(3), acc, dt)
-    r1 = _rel(0.3)
-    assert fusion.update(1, RelativePose(**{**r1.__dict__, "new_keyframe": True})) is True
-    assert _yaw_deg(ukf.state().T_world_body) == pytest.approx(0.3, abs=0.01)
-    for _ in range(10):
-        ukf.predict_imu(np.zeros(3), acc, dt)
-    var_now = ukf.cam_pose_covariance()[5, 5]
-    yaw_prior = _yaw_deg(ukf.state().T_world_body)  # 0.3 and on: the filter read a gyro bias into it
-    assert yaw_prior > 0.29
-    r2 = _rel(0.0)
-    snap = RelativePose(**{**r2.__dict__, "keyframe_index": 0, "relocalised": True, "new_keyframe": True})
-    assert fusion.update(2, snap) is True
-    assert fusion.relocalised == 1 and fusion.clone_index == 2
-    # Scalar Kalman update by hand: z = 0 (stored yaw 0 + measured 0) with the stored pose's
-    # variance as its noise, against the prior yaw with the current variance.
-    expected = yaw_prior - yaw_prior * var_now / (var_now + var_kf)
-    assert 0.3 * yaw_prior < expected < 0.7 * yaw_prior
-    assert _yaw_deg(ukf.state().T_world_body) == pytest.approx(expected, abs=0.01)
 
 
 # -- evaluate_vo --merge-into ---------------------------------------------------------------------
