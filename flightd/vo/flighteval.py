@@ -522,8 +522,8 @@ def evaluate_flights(
         "comparable_with_paper": (
             "every row uses the paper's metric; inputs match the paper's method only for vbpet_mono "
             "(paper_vbpet: monocular RGB), deepvo_mono (paper_deepvo) and the ukf_* rows (paper_ukf; "
-            "the paper does not state its UKF's inputs); classical, learned, learned_no_aug use "
-            "sensor depth and imu_only no camera, so they have no like-for-like paper row. The "
+            "the paper does not state its UKF's inputs); classical, classical_kf, learned, "
+            "learned_no_aug use sensor depth and imu_only no camera, so they have no like-for-like paper row. The "
             "flights are simulated rooms, not the paper's paper-drone flights"
         ),
         "rows": rows,
