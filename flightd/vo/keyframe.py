@@ -8,6 +8,13 @@ too few inliers, too small a share of the keyframe's corners, inliers bunched in
 a rotation or baseline), so the error accumulates per keyframe switch instead of per frame. A camera
 hovering with jitter keeps one keyframe and its pose error stays bounded.
 
+In flight the gain is smaller: measured against an older keyframe the KLT templates deform and the
+pose error grows with the baseline, so keyframes switch every 2-3 frames at 7.5 fps, and much of
+the frame-to-frame drift grows with the distance flown rather than with the frame count. On the
+3 held-out 10-minute flights (docs/vo_eval.json, flight_level) the visual-only yaw error drops from
+0.94 to 0.69 deg, roll / pitch rise from 0.35 / 0.35 to 0.36 / 0.41 deg, and fused with the IMU the
+yaw error is larger than with frame-to-frame odometry (1.04 against 0.70 deg).
+
 Per frame the work is one KLT (forward + backward) against the keyframe and one PnP, as
 frame-to-frame; corners are detected only when a keyframe is taken (frame-to-frame detects on every
 frame), so it costs no more per frame than the frame-to-frame odometry.
