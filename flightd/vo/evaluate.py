@@ -18,7 +18,8 @@ learned model's training rooms 1000+ and validation rooms 9000+), ``random_traje
 Kinect-like depth noise (1.5 mm at 1 m, 2 % dropouts, as the learned model was trained with).
 Frames are rendered once and streamed through every estimator, so all see the same pairs.
 
-Estimators: ``classical`` (GFTT + KLT + PnP), ``learned`` / ``learned_no_aug`` (the RGB-D VbPET-style
+Estimators: ``classical`` (GFTT + KLT + PnP, frame to frame), ``classical_kf`` (the same against a
+retained keyframe, ``flightd.vo.keyframe``), ``learned`` / ``learned_no_aug`` (the RGB-D VbPET-style
 network, when present), ``vbpet_mono`` / ``deepvo_mono`` (monocular RGB networks, ``flightd.vo.mono``,
 when present), ``ukf`` (``VisualInertialUkf`` fusing a simulated 200 Hz IMU, noisy and biased, derived
 from the true trajectory, with the classical odometry; its relative pose is the fused motion between
@@ -45,6 +46,7 @@ from flightd.vo.estimator import RelativePose, RelativePoseEstimator
 from flightd.vo.flighteval import PAPER_FLIGHT_DEG, FlightEvalConfig, evaluate_flights
 from flightd.vo.flightsim import FlightConfig, FlightResult, fly_path
 from flightd.vo.imusim import imu_from_poses
+from flightd.vo.keyframe import KeyframeOdometry
 from flightd.vo.longflight import LongFlightConfig
 from flightd.vo.poses import angle_errors_deg, relative_pose
 from flightd.vo.synth import DepthNoise, RoomScene, T_body_cam_forward, random_trajectory
@@ -65,7 +67,15 @@ __all__ = [
 F64 = NDArray[np.float64]
 
 EVAL_ROOM_SEED0 = 20_000  # held-out rooms: the learned model trains on 1000+ and validates on 9000+
-ALL_ESTIMATORS = ("classical", "learned", "learned_no_aug", "vbpet_mono", "deepvo_mono", "ukf")
+ALL_ESTIMATORS = (
+    "classical",
+    "classical_kf",
+    "learned",
+    "learned_no_aug",
+    "vbpet_mono",
+    "deepvo_mono",
+    "ukf",
+)
 # The paper's Fig. 9 mean absolute roll / pitch / yaw errors, degrees, of the attitude along a
 # 10-minute flight: comparable with the flight-level figures only, never with the per-pair ones.
 PAPER_FLOORS_DEG = PAPER_FLIGHT_DEG
@@ -103,6 +113,8 @@ def make_estimator(name: str) -> RelativePoseEstimator | str:
     """The estimator ``name`` (any of ALL_ESTIMATORS but ukf), or why it is missing."""
     if name == "classical":
         return ClassicalOdometry()
+    if name == "classical_kf":
+        return KeyframeOdometry()
     if name in ("learned", "learned_no_aug"):
         return make_learned(name)
     if name in ("vbpet_mono", "deepvo_mono"):
