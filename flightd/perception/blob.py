@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from fractions import Fraction
 from typing import Any, cast
 
 import cv2
@@ -37,9 +38,11 @@ from numpy.typing import NDArray
 
 from flightd.msgs import Detection2D
 from flightd.perception.image import checked_u8
+from flightd.perception.window import Rect, crop_with_guard, inside
 from flightd.schema import ConfigError, param
 
 _INF_F32 = np.float32(np.inf)
+MAX_CELL_PX = 64  # downscale factors p/q with q up to this crop exactly; others crop approximately
 MAX_CACHED_SCALES = 8  # one OpenCV detector per image-size/downscale combination seen; frames rarely vary
 
 
@@ -250,21 +253,73 @@ class BlobDetector:
             self._detectors[key] = det
         return det
 
-    def find(self, image: Any) -> tuple[Detection2D, ...]:
-        """Blobs in `image` (raw pixels, see module docstring); ValueError on an unusable image."""
+    def guard_px(self) -> int | None:
+        """How far round a window the crop must reach for every hit inside the window to come out
+        exactly as in the full frame; None when no bound exists (area unfiltered: a blob may be any size).
+
+        A blob that passes lies within its radius r_max = sqrt(max_area / pi) of its centre; a region
+        cut by the crop edge and passing the filters lies within ~2 r_max of its centre; its centre may
+        join a group within min_dist_between_blobs_px; the pre-blur reaches 4 sigma. With downscale the
+        crop also moves by whole resize cells."""
         cfg = self.config
-        grey = grey_u8(image)
-        height_px, width_px = grey.shape
+        if not cfg.filter_by_area:
+            return None
+        r_max = math.sqrt(cfg.max_area_px2 / math.pi)
+        guard = 2.0 * r_max + cfg.min_dist_between_blobs_px + 4.0 * cfg.blur_sigma_px + 4.0
+        return math.ceil(guard + 2.0 * self._cell_px())
+
+    def _cell_px(self) -> int:
+        """Source pixels per whole resize cell: a crop origin on a multiple of this is resized exactly
+        as the same pixels of the full frame (downscale p/q: q pixels become p)."""
+        if self.config.downscale >= 1.0:
+            return 1
+        frac = Fraction(self.config.downscale).limit_denominator(MAX_CELL_PX)
+        return frac.denominator if abs(float(frac) - self.config.downscale) < 1e-12 else 1
+
+    def find(self, image: Any, window: Rect | None = None) -> tuple[Detection2D, ...]:
+        """Blobs in `image` (raw pixels, see module docstring); ValueError on an unusable image.
+
+        With `window` (x, y, w, h, full-res px), only the hits whose centres lie in it, found in a crop
+        of the window plus `guard_px()`: the same hits, to float rounding, as the full frame has there
+        (flightd.perception.window). The grey conversion, too, covers only the crop."""
+        cfg = self.config
+        image = checked_u8(image)
+        height_px, width_px = image.shape[:2]
         x0, y0, w, h = clip_roi(cfg.roi_px, width_px, height_px)
-        work: NDArray[Any] = grey[y0 : y0 + h, x0 : x0 + w]
+        guard = self.guard_px()
+        if window is not None and guard is not None:
+            cell = self._cell_px()
+            cx, cy, cw, ch = crop_with_guard(window, guard, width_px, height_px)
+            # The crop starts on a whole resize cell of the ROI, so its pixels resize as in the full frame.
+            cx0 = max(x0, x0 + (cx - x0) // cell * cell)
+            cy0 = max(y0, y0 + (cy - y0) // cell * cell)
+            cx1, cy1 = min(x0 + w, cx + cw), min(y0 + h, cy + ch)
+            if cell > 1:  # whole cells too, unless the ROI's edge ends it
+                cx1 = min(x0 + w, cx0 + -(-(cx1 - cx0) // cell) * cell)
+                cy1 = min(y0 + h, cy0 + -(-(cy1 - cy0) // cell) * cell)
+            if cx1 <= cx0 or cy1 <= cy0:
+                return ()
+            hits = self._find_in(image[cy0:cy1, cx0:cx1], cx0, cy0, roi_wh=(w, h))
+            return tuple(d for d in hits if inside(window, d.u_px, d.v_px))
+        return self._find_in(image[y0 : y0 + h, x0 : x0 + w], x0, y0, roi_wh=(w, h))
+
+    def _find_in(
+        self, region: NDArray[np.uint8], x0: int, y0: int, roi_wh: tuple[int, int]
+    ) -> tuple[Detection2D, ...]:
+        """Hits of the region (BGR or grey) whose top-left pixel is (x0, y0) of the full frame; the
+        resize factor is the ROI's (`roi_wh`), so a crop of it scales exactly as the whole."""
+        cfg = self.config
+        work: NDArray[Any] = grey_u8(region)
+        h, w = work.shape
         sx = sy = 1.0
         if cfg.downscale < 1.0:
-            w_s, h_s = max(1, round(w * cfg.downscale)), max(1, round(h * cfg.downscale))
+            roi_w, roi_h = roi_wh
+            rw, rh = max(1, round(roi_w * cfg.downscale)), max(1, round(roi_h * cfg.downscale))
+            sx, sy = rw / roi_w, rh / roi_h
+            w_s, h_s = max(1, round(w * sx)), max(1, round(h * sy))
             # INTER_AREA averages the source pixels: no aliasing of the wall texture into fake blobs.
             work = cv2.resize(work, (w_s, h_s), interpolation=cv2.INTER_AREA)
             sx, sy = w_s / w, h_s / h
-        elif not work.flags.c_contiguous:
-            work = np.ascontiguousarray(work)
         scale = math.sqrt(sx * sy)
         if cfg.blur_sigma_px > 0.0:
             work = cv2.GaussianBlur(work, (0, 0), cfg.blur_sigma_px * scale)
@@ -279,3 +334,7 @@ class BlobDetector:
             )
             for kp in keypoints
         )
+
+    def twin(self) -> BlobDetector:
+        """A detector with the same settings for another thread (OpenCV detectors are per thread)."""
+        return BlobDetector(self.config)

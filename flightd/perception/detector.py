@@ -37,6 +37,7 @@ import numpy as np
 from flightd.log import get_logger
 from flightd.msgs import Detection2D, Detections
 from flightd.perception.blob import BlobConfig, BlobDetector
+from flightd.perception.window import Rect, WindowConfig, inside
 from flightd.perception.yolo import YoloConfig, YoloDetector
 from flightd.schema import ConfigError, param, section
 from flightd.tracking.identity import BlockEvidenceConfig, block_evidence
@@ -58,11 +59,12 @@ class Detector(Protocol):
 
 
 class DetectorCore(Protocol):
-    """A pure detector: hits of one image in raw full-resolution pixels; ValueError on an unusable image."""
+    """A pure detector: hits of one image in raw full-resolution pixels; ValueError on an unusable image.
+    With `window`, only the hits inside it, as the full frame has them (flightd.perception.window)."""
 
     name: str
 
-    def find(self, image: Any) -> tuple[Detection2D, ...]: ...
+    def find(self, image: Any, window: Rect | None = None) -> tuple[Detection2D, ...]: ...
 
 
 DETECTOR_TYPES: dict[str, Callable[[DetectorConfig], DetectorCore]] = {
@@ -78,6 +80,9 @@ class DetectorConfig:
     onnx: YoloConfig = section(YoloConfig, "ONNX YOLOv8 / YOLO11 detect export through onnxruntime")
     block: BlockEvidenceConfig = section(
         BlockEvidenceConfig, "each hit's confidence: evidence of the target's block round it"
+    )
+    window: WindowConfig = section(
+        WindowConfig, "after acquisition, search a window round the followed target's predicted pixel"
     )
 
 
@@ -103,8 +108,24 @@ class MeteredDetector:
         self.last_error = ""
         self._latency_s: collections.deque[float] = collections.deque(maxlen=LATENCY_WINDOW_FRAMES)
         self._latency_max_s = 0.0
+        self.window_frames = 0  # frames searched in a window only
+        self.window_misses = 0  # ... that found nothing there and searched the full frame too
+        self.rest_frames = 0  # rest-of-frame searches (detect_rest)
+        self.rest_errors = 0
+        self._rest_core: Any = None
+        self._rest_for: Any = None
 
-    def detect(self, image: Any, t_s: float, frame_id: int) -> Detections:
+    def supports_window(self) -> bool:
+        """Whether the core can search a window exactly (blob: bounded blob size; ONNX: dynamic model)."""
+        core = self.core
+        guard = getattr(core, "guard_px", None)
+        if callable(guard):
+            return guard() is not None
+        return bool(getattr(core, "supports_window", False))
+
+    def detect(self, image: Any, t_s: float, frame_id: int, window: Rect | None = None) -> Detections:
+        """The frame's hits; with `window`, those inside it, and when the window has none, the full
+        frame's (a search of the whole same frame: a miss never costs the target a frame)."""
         self.frames += 1
         t0 = self._timer()
         items: tuple[Detection2D, ...] = ()
@@ -112,13 +133,15 @@ class MeteredDetector:
         # (swap_core), so a frame never sees half of the old settings and half of the new.
         core = self.core
         try:
-            items = core.find(image)
-            if self.block is not None and items:
-                cfg = self.block
-                items = tuple(
-                    replace(d, confidence=block_evidence(image, d.u_px, d.v_px, d.size_px, cfg))
-                    for d in items
-                )
+            if window is not None:
+                self.window_frames += 1
+                items = core.find(image, window)
+                if not items:
+                    self.window_misses += 1
+                    items = core.find(image)
+            else:
+                items = core.find(image)
+            items = self._scored(image, items)
         except ValueError as e:
             self.bad_frames += 1
             self.last_error = f"bad image: {e}"
@@ -139,6 +162,33 @@ class MeteredDetector:
         self._latency_s.append(latency_s)
         self._latency_max_s = max(self._latency_max_s, latency_s)
         return Detections(t_s=t_s, frame_id=frame_id, detector=self.name, items=items, latency_s=latency_s)
+
+    def _scored(self, image: Any, items: tuple[Detection2D, ...]) -> tuple[Detection2D, ...]:
+        if self.block is None or not items:
+            return items
+        cfg = self.block
+        return tuple(
+            replace(d, confidence=block_evidence(image, d.u_px, d.v_px, d.size_px, cfg)) for d in items
+        )
+
+    def detect_rest(self, image: Any, t_s: float, frame_id: int, window: Rect) -> Detections:
+        """The hits outside `window` (the rest of a frame whose window was searched), on another
+        thread than detect(): a core of its own where the core is not thread-safe. Never raises; its
+        counters are separate (`rest_*`)."""
+        core = self.core
+        if self._rest_for is not core:
+            twin = getattr(core, "twin", None)
+            self._rest_core, self._rest_for = (twin() if callable(twin) else core), core
+        items: tuple[Detection2D, ...] = ()
+        try:
+            hits = self._rest_core.find(image)
+            items = self._scored(image, tuple(d for d in hits if not inside(window, d.u_px, d.v_px)))
+        except Exception as e:  # as detect(): an empty batch instead
+            self.rest_errors += 1
+            if _log_now(self.rest_errors):
+                log.warning("rest-of-frame search failed", detector=self.name, error=str(e))
+        self.rest_frames += 1
+        return Detections(t_s=t_s, frame_id=frame_id, detector=self.name, items=items)
 
     def retuned_core(self, config: DetectorConfig) -> DetectorCore:
         """A new core for `config`, sharing what cannot change live (the onnxruntime session);
@@ -167,6 +217,9 @@ class MeteredDetector:
             "latency_p50_ms": p50 * 1e3,
             "latency_p99_ms": p99 * 1e3,
             "latency_max_ms": self._latency_max_s * 1e3,
+            "window_frames": self.window_frames,
+            "window_misses": self.window_misses,
+            "rest_frames": self.rest_frames,
         }
         core_status = getattr(self.core, "status", None)
         if callable(core_status):

@@ -31,13 +31,17 @@ from flightd.msgs import (
     Detections,
     Detections3D,
     FrameTrace,
+    MissionStatus,
     ServoState,
     ToFFrame,
     WallPlane,
 )
+from flightd.perception.camera import KannalaBrandtCamera
 from flightd.perception.depth import DepthConfig, DepthFusion, DepthLookup, NormalEstimation
 from flightd.perception.detector import DetectorConfig, MeteredDetector
+from flightd.perception.window import WindowPlan, WindowPolicy
 from flightd.priority import raise_thread_priority
+from flightd.tracking.core import TrackEstimate
 
 log = get_logger("flightd.perception")
 
@@ -56,6 +60,7 @@ class PerceptionTask:
         detector_config: DetectorConfig | None = None,
         wall: NormalEstimation | None = None,
         clock: Clock | None = None,
+        camera: KannalaBrandtCamera | None = None,
     ) -> None:
         self.detector = detector
         self.clock = clock  # None: no latency trace (replay, tests of the numbers only)
@@ -81,6 +86,18 @@ class PerceptionTask:
         # the machine otherwise takes their CPU and every frame waits for it.
         self._det_pool = ThreadPoolExecutor(1, "detector", initializer=raise_thread_priority)
         self._depth_pool = ThreadPoolExecutor(1, "depth", initializer=raise_thread_priority)
+        # Track-guided window (flightd.perception.window): the followed target's estimate and the
+        # mission's state say where to look. The rest-of-frame search runs on a thread of its own at
+        # the default priority, behind the latency path.
+        self.t_target = bus.topic("target_estimate", TrackEstimate)
+        self.t_mission = bus.topic("mission_status", MissionStatus)
+        full_camera = camera or getattr(depth, "camera_full", None) or getattr(depth, "camera", None)
+        self._camera = full_camera
+        self.window: WindowPolicy | None = None
+        self._make_window_policy()
+        self._rest_pool = ThreadPoolExecutor(1, "detector-rest")
+        self._rest_busy = False
+        self.rest_batches = 0
         self.depth_frames = 0
         self.depth_errors = 0
         self.points_total = 0
@@ -101,29 +118,85 @@ class PerceptionTask:
         finally:
             self._det_pool.shutdown(wait=False, cancel_futures=True)
             self._depth_pool.shutdown(wait=False, cancel_futures=True)
+            self._rest_pool.shutdown(wait=False, cancel_futures=True)
+
+    def _make_window_policy(self) -> None:
+        cfg = self._detector_config.window
+        cam = self._camera
+        ok = cfg.enabled and cam is not None and self.detector.supports_window()
+        self.window = WindowPolicy(cfg, cam) if ok and cam is not None else None
+
+    def plan(self, frame: CameraFrame, *, rest_possible: bool = True) -> WindowPlan:
+        """Where to search this frame (on the loop's thread: reads the latest estimate and state)."""
+        policy, cam = self.window, self._camera
+        shape = getattr(frame.image, "shape", None)
+        if policy is None or cam is None or shape is None or tuple(shape[:2]) != (cam.height, cam.width):
+            return WindowPlan(None, False, "off")
+        mission = self.t_mission.latest()
+        return policy.plan(
+            frame.t_s,
+            self.t_target.latest(),
+            mission.state if mission is not None else None,
+            rest_possible=rest_possible,
+        )
+
+    def _detect_planned(self, frame: CameraFrame, plan: WindowPlan) -> Detections:
+        """The window's hits and, when a rest-of-frame search is due, the rest's, as one batch (lockstep
+        and replay: the same hits as the full frame, in a deterministic order)."""
+        misses = self.detector.window_misses
+        dets = self.detector.detect(frame.image, frame.t_s, frame.frame_id, plan.window)
+        if plan.window is not None and plan.rest and self.detector.window_misses == misses:
+            rest = self.detector.detect_rest(frame.image, frame.t_s, frame.frame_id, plan.window)
+            dets = replace(dets, items=dets.items + rest.items)
+        return dets
+
+    async def _rest_of(self, frame: CameraFrame, window: tuple[int, int, int, int]) -> None:
+        """The rest of a windowed frame, published as a second batch of the same frame (no trace)."""
+        loop = asyncio.get_running_loop()
+        try:
+            rest = await loop.run_in_executor(
+                self._rest_pool, self.detector.detect_rest, frame.image, frame.t_s, frame.frame_id, window
+            )
+            self.rest_batches += 1
+            self._publish_detections(rest)
+        finally:
+            self._rest_busy = False
 
     async def _camera_loop(self) -> None:
         loop = asyncio.get_running_loop()
         sub = self._camera_sub
+        background = self._detector_config.window.background_rest
+        rest_tasks: set[asyncio.Task[None]] = set()
         while True:
             frame = await sub.next()
+            plan = self.plan(frame, rest_possible=not self._rest_busy)
+            if not background:
+                plan_now, rest_later = plan, False
+            else:
+                plan_now, rest_later = replace(plan, rest=False), plan.rest and plan.window is not None
+            misses = self.detector.window_misses
             if self.clock is None or not getattr(getattr(self.clock, "sync", None), "synced", True):
                 # Not traced before the link clock follows the autopilot: the capture stamp is
                 # autopilot time, the others would still be host time.
-                dets = await loop.run_in_executor(
-                    self._det_pool, self.detector.detect, frame.image, frame.t_s, frame.frame_id
-                )
+                dets = await loop.run_in_executor(self._det_pool, self._detect_planned, frame, plan_now)
             else:
                 trace = FrameTrace(
                     frame.frame_id, frame.t_s, frame.received_t_s, dequeued_t_s=self.clock.now_s()
                 )
-                dets = await loop.run_in_executor(self._det_pool, self._detect_traced, frame, trace)
+                dets = await loop.run_in_executor(self._det_pool, self._detect_traced, frame, trace, plan_now)
             self._publish_detections(dets)
+            # A window that found nothing searched the whole frame already: no rest to do.
+            if rest_later and self.detector.window_misses == misses and plan.window is not None:
+                self._rest_busy = True
+                task = asyncio.create_task(self._rest_of(frame, plan.window), name="detector rest")
+                rest_tasks.add(task)
+                task.add_done_callback(rest_tasks.discard)
 
     def submit_camera(self, frame: CameraFrame) -> Future[Detections]:
         """The detector on its worker thread; `publish_detections(result)` later, on the loop's
-        thread (lockstep: at a fixed later tick, whatever the thread's pace)."""
-        return self._det_pool.submit(self.detector.detect, frame.image, frame.t_s, frame.frame_id)
+        thread (lockstep: at a fixed later tick, whatever the thread's pace). A due rest-of-frame
+        search is merged into the same batch."""
+        return self._det_pool.submit(self._detect_planned, frame, self.plan(frame))
 
     def submit_tof(self, tof: ToFFrame) -> Future[tuple[Any, WallPlane | None]]:
         """Depth on its worker thread; `publish_depth_result(future)` later, on the loop's thread."""
@@ -143,12 +216,12 @@ class PerceptionTask:
         self._publish_depth(result)
         return True
 
-    def _detect_traced(self, frame: CameraFrame, trace: FrameTrace) -> Detections:
+    def _detect_traced(self, frame: CameraFrame, trace: FrameTrace, plan: WindowPlan) -> Detections:
         """detect() with its stamps, on the detector thread."""
         assert self.clock is not None
         now_s = self.clock.now_s
         t0_s, cpu0_s = now_s(), time.thread_time()
-        dets = self.detector.detect(frame.image, frame.t_s, frame.frame_id)
+        dets = self._detect_planned(frame, plan)
         cpu_s = (time.thread_time() - cpu0_s) * getattr(self.clock, "rate", 1.0)  # in autopilot seconds
         trace = replace(
             trace, detect_start_t_s=t0_s, detect_end_t_s=now_s(), detect_cpu_s=cpu_s, detector=dets.detector
@@ -157,7 +230,7 @@ class PerceptionTask:
 
     def process_camera(self, frame: CameraFrame) -> Detections3D:
         """One camera frame on the calling thread (replay: no executor, nothing reordered)."""
-        return self._publish_detections(self.detector.detect(frame.image, frame.t_s, frame.frame_id))
+        return self._publish_detections(self._detect_planned(frame, self.plan(frame)))
 
     def process_tof(self, tof: ToFFrame) -> bool:
         """One ToF frame on the calling thread (replay); False when depth failed for it."""
@@ -231,7 +304,10 @@ class PerceptionTask:
             self.depth = new_depth
         if self.wall is not None and depth.plane != self._depth_config.plane:
             self.wall = NormalEstimation(depth.plane, self.wall.camera, self.wall.extrinsics)
+        window_changed = detector.window != self._detector_config.window
         self._detector_config, self._depth_config = detector, depth
+        if window_changed or new_core is not None:
+            self._make_window_policy()
         log.info("perception retuned", detector=new_core is not None, depth=new_depth is not None)
 
     def status(self) -> dict[str, Any]:
@@ -246,4 +322,6 @@ class PerceptionTask:
             "points_total": self.points_total,
             "points_valid": self.points_valid,
             "latest_valid_p_cam_m": latest,
+            "window": None if self.window is None else dict(self.window.reasons),
+            "rest_batches": self.rest_batches,
         }

@@ -33,6 +33,7 @@ import copy
 import dataclasses
 import math
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any, cast
 
@@ -44,6 +45,7 @@ from numpy.typing import NDArray
 from flightd.log import get_logger
 from flightd.msgs import Detection2D
 from flightd.perception.image import checked_u8
+from flightd.perception.window import Rect, inside
 from flightd.schema import ConfigError, param
 
 log = get_logger("flightd.perception.yolo")
@@ -54,6 +56,7 @@ IntArray = NDArray[np.intp]
 PAD_GREY = 114  # ultralytics letterbox fill: the network was trained on this border colour
 DEFAULT_STRIDE_PX = 32  # YOLOv8/11 largest feature stride; input sides must be multiples of it
 MATRIX_NMS_MAX_BOXES = 256  # up to here NMS builds the n x n IoU matrix (0.5 MB of float64)
+MAX_CELL_PX = 16  # letterbox_region resizes a crop when the scale is p/q with p up to this
 PACKAGED_MODEL = Path(__file__).resolve().parents[1] / "models" / "hole_yolo.onnx"
 _OPT_LEVELS = {
     "disabled": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -145,6 +148,14 @@ class YoloConfig:
     max_detections: int = param(100, "", 1, 100000, "hits per frame after NMS, best first")
     target_class_ids: tuple[int, ...] = param(
         (), "", 0, 100000, "class ids that count as targets; empty = every class"
+    )
+    window_guard_px: int = param(
+        80,
+        "px",
+        0,
+        4096,
+        "network-input pixels round a detection window that the network needs to score the window as "
+        "in the full frame (its receptive field; packaged model: outputs equal to 1e-5 from 72 px)",
     )
     warmup_runs: int = param(
         1,
@@ -254,6 +265,39 @@ def letterbox_image(bgr: NDArray[np.uint8], box: Letterbox) -> NDArray[np.uint8]
         resized, box.pad_top_px, bottom, box.pad_left_px, right, cv2.BORDER_CONSTANT, value=(PAD_GREY,) * 3
     )
     return cast(NDArray[np.uint8], padded)
+
+
+def letterbox_region(bgr: NDArray[np.uint8], box: Letterbox, region: Rect) -> NDArray[np.uint8]:
+    """`letterbox_image(bgr, box)` cut to `region` (x, y, w, h in network-input pixels), pixel for
+    pixel, without resizing the whole frame when the scale is a ratio of small whole numbers: a source
+    crop that starts on a whole resize cell, with a margin for the interpolation's taps, resizes to
+    exactly the same pixels as the full frame does there."""
+    x, y, w, h = region
+    out = np.full((h, w, 3), PAD_GREY, np.uint8)
+    # the resized image's part of the region, in resized-image pixels
+    rx0, ry0 = max(0, x - box.pad_left_px), max(0, y - box.pad_top_px)
+    rx1 = min(box.resized_w_px, x + w - box.pad_left_px)
+    ry1 = min(box.resized_h_px, y + h - box.pad_top_px)
+    if rx1 <= rx0 or ry1 <= ry0:
+        return out
+    fx = Fraction(box.resized_w_px, box.src_w_px)
+    fy = Fraction(box.resized_h_px, box.src_h_px)
+    if fx.numerator > MAX_CELL_PX or fy.numerator > MAX_CELL_PX:
+        out[:, :] = letterbox_image(bgr, box)[y : y + h, x : x + w]
+        return out
+    # Whole cells (p resized pixels from q source pixels; the reduced fraction makes both sides whole
+    # numbers of cells) round the part, plus a cell of margin for the interpolation's taps.
+    px_, qx, py_, qy = fx.numerator, fx.denominator, fy.numerator, fy.denominator
+    cx0, cy0 = max(0, rx0 // px_ - 1), max(0, ry0 // py_ - 1)
+    cx1 = min(box.src_w_px // qx, -(-rx1 // px_) + 1)
+    cy1 = min(box.src_h_px // qy, -(-ry1 // py_) + 1)
+    sy1, sx1, dx1, dy1 = cy1 * qy, cx1 * qx, cx1 * px_, cy1 * py_
+    src = bgr[cy0 * qy : sy1, cx0 * qx : sx1]
+    resized = cv2.resize(src, (dx1 - cx0 * px_, dy1 - cy0 * py_), interpolation=cv2.INTER_LINEAR)
+    ox, oy = cx0 * px_, cy0 * py_
+    ix0, iy0 = rx0 + box.pad_left_px - x, ry0 + box.pad_top_px - y
+    out[iy0 : iy0 + ry1 - ry0, ix0 : ix0 + rx1 - rx0] = resized[ry0 - oy : ry1 - oy, rx0 - ox : rx1 - ox]
+    return out
 
 
 def input_tensor(letterboxed_bgr: NDArray[np.uint8], dtype: Any = np.float32) -> NDArray[Any]:
@@ -676,23 +720,66 @@ class YoloDetector:
         """The letterbox this detector applies to an image of src_hw_px = (height, width)."""
         return letterbox_geometry(src_hw_px, self._input_hw, self._stride, self._rect)
 
-    def find(self, image: Any) -> tuple[Detection2D, ...]:
-        """Targets in `image` (raw pixels, see module docstring); ValueError on an unusable image."""
+    @property
+    def supports_window(self) -> bool:
+        """A window needs a model that takes smaller inputs (a dynamic-shape export)."""
+        return self.info.input_dynamic
+
+    def input_region(self, src_hw_px: tuple[int, int], window: Rect) -> Rect:
+        """The network-input pixels (x, y, w, h) to run for a source `window`: the window's image in
+        the full frame's letterbox, grown by `window_guard_px` and widened to whole strides of the full
+        input's grid (so every cell sees what it sees in the full frame)."""
+        box = self.geometry(src_hw_px)
+        s, g = self._stride, self.config.window_guard_px
+        x, y, w, h = window
+        x0 = x * box.scale_x + box.pad_left_px - g
+        y0 = y * box.scale_y + box.pad_top_px - g
+        x1 = (x + w) * box.scale_x + box.pad_left_px + g
+        y1 = (y + h) * box.scale_y + box.pad_top_px + g
+        X0, Y0 = max(0, math.floor(x0 / s) * s), max(0, math.floor(y0 / s) * s)
+        X1 = min(box.input_w_px, math.ceil(x1 / s) * s)
+        Y1 = min(box.input_h_px, math.ceil(y1 / s) * s)
+        return X0, Y0, max(0, X1 - X0), max(0, Y1 - Y0)
+
+    def find(self, image: Any, window: Rect | None = None) -> tuple[Detection2D, ...]:
+        """Targets in `image` (raw pixels, see module docstring); ValueError on an unusable image.
+
+        With `window` (x, y, w, h, source px) and a dynamic-shape model, only the hits whose centres
+        lie in it, from the network run on `input_region()` of the full frame's letterbox at the
+        full frame's scale: the same hits as the full frame has there (the model was trained at that
+        scale: a crop at native resolution would show it the hole larger than it knows it)."""
         cfg = self.config
         bgr = bgr_u8(image)
         box = self.geometry((bgr.shape[0], bgr.shape[1]))
-        raw = self._run(letterbox_image(bgr, box))
+        if window is None or not self.supports_window:
+            raw = self._run(letterbox_image(bgr, box))
+            offset = (0.0, 0.0)
+        else:
+            region = self.input_region((bgr.shape[0], bgr.shape[1]), window)
+            if region[2] <= 0 or region[3] <= 0:
+                return ()
+            raw = self._run(letterbox_region(bgr, box, region))
+            offset = (float(region[0]), float(region[1]))
         try:
             boxes, scores, cls = decode(
                 raw, self._num_classes, cfg.conf_threshold, cfg.max_candidates, cfg.target_class_ids
             )
         except ValueError as e:
             raise RuntimeError(f"model output changed at run time: {e}") from None
+        if offset != (0.0, 0.0):
+            boxes = boxes + np.array([offset[0], offset[1], offset[0], offset[1]])
         if cfg.class_agnostic_nms:
             keep = nms(boxes, scores, cfg.iou_threshold, cfg.max_detections)
         else:
             keep = batched_nms(boxes, scores, cls, cfg.iou_threshold, cfg.max_detections)
-        return to_detections(box.to_source(boxes[keep]), scores[keep], cls[keep], box.src_w_px, box.src_h_px)
+        dets = to_detections(box.to_source(boxes[keep]), scores[keep], cls[keep], box.src_w_px, box.src_h_px)
+        if window is not None and self.supports_window:
+            return tuple(d for d in dets if inside(window, d.u_px, d.v_px))
+        return dets
+
+    def twin(self) -> YoloDetector:
+        """This detector for another thread: onnxruntime's session.run is thread-safe."""
+        return self
 
     def status(self) -> dict[str, Any]:
         return dataclasses.asdict(self.info)
