@@ -46,6 +46,8 @@ STAGES: tuple[tuple[str, str, str], ...] = (
     ("daemon", "received_t_s", "sent_t_s"),
 )
 STAGE_NAMES: tuple[str, ...] = (*(s[0] for s in STAGES), "detect_wait")
+# Per search kind (FrameTrace.search: full frame, window, ...), the stages that tell them apart.
+SEARCH_STAGES = ("detect", "daemon", "total")
 DEFAULT_WINDOW = 4096  # ~2 min of frames at 30 Hz
 STEP_BACK_TOLERANCE_S = 1e-6  # stamps read on two threads may disagree by float rounding, no more
 
@@ -110,6 +112,9 @@ class LatencyStats:
         self.traces = 0
         self.discarded = 0  # stamps went backwards: the clock stepped during the frame
         self.detector = ""
+        self._window = window
+        # FrameTrace.search -> SEARCH_STAGES: a windowed frame's figures beside a full frame's
+        self.by_search: dict[str, dict[str, StageStats]] = {}
 
     def add(self, tr: FrameTrace) -> bool:
         """Add one trace's stages; False (counted in `discarded`) when its stamps go backwards."""
@@ -122,6 +127,12 @@ class LatencyStats:
             self.detector = tr.detector
         for name, x in times.items():
             self.stages[name].add(x)
+        if tr.search:
+            per = self.by_search.get(tr.search)
+            if per is None:
+                per = self.by_search[tr.search] = {n: StageStats(self._window) for n in SEARCH_STAGES}
+            for name in SEARCH_STAGES:
+                per[name].add(times[name])
         return True
 
     def extend(self, traces: Iterable[FrameTrace]) -> LatencyStats:
@@ -131,12 +142,16 @@ class LatencyStats:
 
     def summary(self) -> dict[str, Any]:
         """{"traces", "discarded", "detector", "stages": {stage: {n, p50_ms, p99_ms, max_ms, max_all_ms,
-        mean_ms}}}."""
+        mean_ms}}, "by_search": {search: {stage: ...}} for SEARCH_STAGES}."""
         return {
             "traces": self.traces,
             "discarded": self.discarded,
             "detector": self.detector,
             "stages": {name: st.summary() for name, st in self.stages.items()},
+            "by_search": {
+                k: {name: st.summary() for name, st in per.items()}
+                for k, per in sorted(self.by_search.items())
+            },
         }
 
 
@@ -165,6 +180,13 @@ def latency_text(summary: dict[str, Any]) -> str:
             f"  {name:<12} {_cell(st.get('p50_ms'))} {_cell(st.get('p99_ms'))} {_cell(st.get('max_ms'))} "
             f"{st.get('n', 0):>7}"
         )
+    for search, per in (summary.get("by_search") or {}).items():
+        for name, st in per.items():
+            label = f"{name}[{search}]"
+            lines.append(
+                f"  {label:<12} {_cell(st.get('p50_ms'))} {_cell(st.get('p99_ms'))} {_cell(st.get('max_ms'))} "
+                f"{st.get('n', 0):>7}"
+            )
     return "\n".join(lines)
 
 

@@ -215,6 +215,7 @@ class FrameTrace:
     control_t_s: float = NAN
     sent_t_s: float = NAN
     detector: str = ""
+    search: str = ""  # full | window | window+full (the window found nothing) (flightd.perception.window)
 
     @property
     def t_s(self) -> float:

@@ -143,12 +143,21 @@ class PerceptionTask:
     def _detect_planned(self, frame: CameraFrame, plan: WindowPlan) -> Detections:
         """The window's hits and, when a rest-of-frame search is due, the rest's, as one batch (lockstep
         and replay: the same hits as the full frame, in a deterministic order)."""
+        dets, _ = self._detect_searched(frame, plan)
+        return dets
+
+    def _detect_searched(self, frame: CameraFrame, plan: WindowPlan) -> tuple[Detections, str]:
+        """_detect_planned and what was searched: full, window, window+full (the window had nothing)."""
         misses = self.detector.window_misses
         dets = self.detector.detect(frame.image, frame.t_s, frame.frame_id, plan.window)
-        if plan.window is not None and plan.rest and self.detector.window_misses == misses:
+        if plan.window is None:
+            return dets, "full"
+        if self.detector.window_misses != misses:
+            return dets, "window+full"
+        if plan.rest:
             rest = self.detector.detect_rest(frame.image, frame.t_s, frame.frame_id, plan.window)
-            dets = replace(dets, items=dets.items + rest.items)
-        return dets
+            return replace(dets, items=dets.items + rest.items), "window+rest"
+        return dets, "window"
 
     async def _rest_of(self, frame: CameraFrame, window: tuple[int, int, int, int]) -> None:
         """The rest of a windowed frame, published as a second batch of the same frame (no trace)."""
@@ -221,10 +230,15 @@ class PerceptionTask:
         assert self.clock is not None
         now_s = self.clock.now_s
         t0_s, cpu0_s = now_s(), time.thread_time()
-        dets = self._detect_planned(frame, plan)
+        dets, search = self._detect_searched(frame, plan)
         cpu_s = (time.thread_time() - cpu0_s) * getattr(self.clock, "rate", 1.0)  # in autopilot seconds
         trace = replace(
-            trace, detect_start_t_s=t0_s, detect_end_t_s=now_s(), detect_cpu_s=cpu_s, detector=dets.detector
+            trace,
+            detect_start_t_s=t0_s,
+            detect_end_t_s=now_s(),
+            detect_cpu_s=cpu_s,
+            detector=dets.detector,
+            search=search,
         )
         return replace(dets, trace=trace)
 

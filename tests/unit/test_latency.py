@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -127,8 +128,31 @@ def test_latency_stats_per_stage_against_numpy():
     assert "total" in text and f"{np.percentile(totals, 99) * 1e3:8.2f}" in text
 
 
+def test_latency_stats_per_search_kind():
+    rng = np.random.default_rng(5)
+    stats = LatencyStats()
+    full, win = [], []
+    for i in range(200):
+        steps = rng.exponential(0.003, 9).tolist()
+        search = "window" if i % 4 else "full"
+        (win if search == "window" else full).append(steps)
+        stats.add(replace(_trace(10.0 + i / 30.0, steps), search=search))
+    stats.add(_trace(20.0, [0.001] * 9))  # no search recorded (an older daemon): in the totals only
+    out = stats.summary()
+    assert sorted(out["by_search"]) == ["full", "window"]
+    w = np.asarray(win)
+    assert out["by_search"]["window"]["total"]["n"] == len(win)
+    assert out["by_search"]["window"]["total"]["p99_ms"] == pytest.approx(
+        np.percentile(w.sum(axis=1), 99) * 1e3, abs=1e-3
+    )
+    assert out["by_search"]["full"]["detect"]["p50_ms"] == pytest.approx(
+        np.percentile(np.asarray(full)[:, 3], 50) * 1e3, abs=1e-3
+    )
+    assert "total[window]" in latency_text(out)
+
+
 def test_a_trace_survives_the_recordings_json():
-    tr = FrameTrace(9, 2.0, received_t_s=2.01, detector="onnx")
+    tr = FrameTrace(9, 2.0, received_t_s=2.01, detector="onnx", search="window")
     assert trace_from_dict(to_jsonable(tr)) == tr
 
 

@@ -7,18 +7,26 @@ Frames are simulator renders (flightd.sim.scene: the wall, its hole and look-ali
 
 from __future__ import annotations
 
+import asyncio
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightd.msgs import Detection2D
+from flightd.app import make_perception
+from flightd.bus import Bus
+from flightd.config import load_profile
+from flightd.harness import REPO_ROOT
+from flightd.msgs import CameraFrame, Detection2D, Detections, MissionStatus
 from flightd.perception.blob import BlobConfig, BlobDetector
 from flightd.perception.camera import KannalaBrandtCamera
 from flightd.perception.detector import DetectorConfig, MeteredDetector
+from flightd.perception.task import PerceptionTask
 from flightd.perception.window import (
     WindowConfig,
     WindowPolicy,
@@ -29,6 +37,7 @@ from flightd.perception.window import (
 from flightd.perception.yolo import YoloConfig, YoloDetector, letterbox_image, letterbox_region
 from flightd.schema import ConfigError, load
 from flightd.sim.scene import Scene, SceneConfig
+from flightd.tracking.core import TargetState, TrackEstimate
 
 CAM = KannalaBrandtCamera.thesis()
 EXACT_PX = 0.01
@@ -288,3 +297,95 @@ def test_a_window_that_finds_nothing_searches_the_full_frame(frames: list[np.nda
     got = det.detect(img, 0.0, 0, empty)
     assert_same(got.items, list(full))
     assert det.window_frames == 1 and det.window_misses == 1
+
+
+# --- the perception task: the window from the bus's estimate and mission state ---------------------
+
+
+def _estimate_at(u_px: float, v_px: float, z_m: float, t_s: float) -> TrackEstimate:
+    ray = CAM.unproject(np.asarray([[u_px, v_px]]))[0]
+    p = tuple(float(c) for c in ray / ray[2] * z_m)
+    return TrackEstimate(
+        t_s=t_s,
+        track_id=1,
+        valid=True,
+        state=TargetState.FOUND,
+        confirmed=True,
+        selected=True,
+        p_world_ned_m=(0.0, 0.0, 0.0),
+        p_body_frd_m=(0.0, 0.0, 0.0),
+        p_cam_m=p,  # type: ignore[arg-type]
+        v_body_frd_mps=(0.0, 0.0, 0.0),
+        var_world_m2=(1e-6, 1e-6, 1e-6),
+        distance_m=z_m,
+        in_fov=True,
+        hits=20,
+        last_hit_t_s=t_s - 0.05,
+    )
+
+
+def _mission(state: str) -> MissionStatus:
+    nan = math.nan
+    return MissionStatus(1.0, state, "", "", nan, nan, 1.0, False, False, 1.0)
+
+
+def _two_holes() -> np.ndarray:
+    img = np.full((CAM.height, CAM.width, 3), 215, np.uint8)
+    cv2.circle(img, (700, 500), 4, (30, 30, 30), -1, lineType=cv2.LINE_AA)  # the target
+    cv2.circle(img, (200, 900), 4, (30, 30, 30), -1, lineType=cv2.LINE_AA)  # a look-alike
+    return img
+
+
+@pytest.fixture
+def perception() -> Iterator[tuple[Bus, PerceptionTask]]:
+    profile = load_profile(REPO_ROOT / "profiles" / "sitl.yaml", {"perception": {"enabled": True}})
+    bus = Bus()
+    task = make_perception(profile, bus)
+    yield bus, task
+    task._det_pool.shutdown(wait=True)
+    task._rest_pool.shutdown(wait=True)
+
+
+def test_lockstep_frames_search_the_window_and_merge_the_periodic_rest(
+    perception: tuple[Bus, PerceptionTask],
+) -> None:
+    bus, task = perception
+    img = _two_holes()
+    bus.topic("mission_status", MissionStatus).publish(_mission("acquire"))
+    bus.topic("target_estimate", TrackEstimate).publish(_estimate_at(700.0, 500.0, 1.0, 1.0))
+    full = task.submit_camera(CameraFrame(1.0, 1, img)).result(timeout=20).items
+    assert len(full) == 2  # acquiring: the full frame
+    bus.topic("mission_status", MissionStatus).publish(_mission("align"))
+    got = []
+    for k in range(6):
+        t = 1.1 + 0.1 * k
+        bus.topic("target_estimate", TrackEstimate).publish(_estimate_at(700.0, 500.0, 1.0, t))
+        got.append(task.submit_camera(CameraFrame(t, 2 + k, img)).result(timeout=20).items)
+    # the first windowed frame is 0.1 s after the full one: window only (the target), and the rest
+    # of the frame again 0.5 s after that full frame, merged into the same batch
+    assert [len(g) for g in got] == [1, 1, 1, 1, 2, 1]
+    assert all(abs(g[0].u_px - 700) < 2 and abs(g[0].v_px - 500) < 2 for g in got)
+    assert_same(got[4], list(full))
+    assert task.window is not None and task.window.reasons == {"mission": 1, "window": 5, "periodic": 1}
+
+
+async def test_live_loop_publishes_the_window_first_and_the_rest_after(
+    perception: tuple[Bus, PerceptionTask],
+) -> None:
+    bus, task = perception
+    img = _two_holes()
+    bus.topic("mission_status", MissionStatus).publish(_mission("approach"))
+    bus.topic("target_estimate", TrackEstimate).publish(_estimate_at(700.0, 500.0, 1.0, 1.0))
+    sub = bus.topic("detections", Detections).subscribe()
+    runner = asyncio.create_task(task.run())
+    try:
+        bus.topic("camera", CameraFrame).publish(CameraFrame(1.0, 1, img))
+        async with asyncio.timeout(20):
+            first = await sub.next()
+            second = await sub.next()
+    finally:
+        runner.cancel()
+    assert first.frame_id == second.frame_id == 1
+    assert [(round(d.u_px), round(d.v_px)) for d in first.items] == [(700, 500)]
+    assert [(round(d.u_px), round(d.v_px)) for d in second.items] == [(200, 900)]
+    assert task.rest_batches == 1
