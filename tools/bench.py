@@ -386,6 +386,13 @@ async def latency_run(
         "overrides": list(overrides),
         "frames": lat["traces"],
         "stages": lat["stages"],
+        # the same per search kind (full frame, window, ...: FrameTrace.search); {} before it existed
+        "by_search": lat.get("by_search", {}),
+        "detector_window": {
+            k: (perception or {}).get("detector", {}).get(k)
+            for k in ("window_frames", "window_misses", "rest_frames")
+        },
+        "window_plans": (perception or {}).get("window"),
         "camera_rate_hz": topics.get("camera", {}).get("rate_hz"),
         "camera_dropped": topics.get("camera", {}).get("dropped"),
         "frame_trace_dropped": topics.get("frame_trace", {}).get("dropped"),
@@ -481,6 +488,21 @@ def latency(args: argparse.Namespace) -> dict[str, Any]:
                 xs = [r["stages"][stage][q] for r in mine if r["stages"].get(stage, {}).get(q) is not None]
                 row[f"{stage}_{q}"] = round(statistics.median(xs), 2) if xs else None
         row["frames"] = sum(r["frames"] for r in mine)
+        searches = sorted({k for r in mine for k in r.get("by_search", {})})
+        row["by_search"] = {}
+        for search in searches:
+            per: dict[str, Any] = {}
+            for stage in ("detect", "daemon", "total"):
+                for q in ("p50_ms", "p99_ms"):
+                    xs = [
+                        r["by_search"][search][stage][q]
+                        for r in mine
+                        if r["by_search"].get(search, {}).get(stage, {}).get(q) is not None
+                    ]
+                    per[f"{stage}_{q}"] = round(statistics.median(xs), 2) if xs else None
+            per["frames"] = sum(r["by_search"].get(search, {}).get("total", {}).get("n", 0) for r in mine)
+            row["by_search"][search] = per
+        row["loadavg"] = [r.get("loadavg_before") for r in mine] + [r.get("loadavg_after") for r in mine]
         summary.append(row)
     return {
         "bench": "latency",
@@ -507,6 +529,16 @@ def latency_table(res: dict[str, Any]) -> str:
             lines.append(
                 f"  {stage:<12} " + " ".join("       -" if c is None else f"{c:8.2f}" for c in cells)
             )
+        for search, per in row.get("by_search", {}).items():
+            for stage in ("detect", "daemon", "total"):
+                cells = [per[f"{stage}_{q}"] for q in ("p50_ms", "p99_ms")]
+                label = f"{stage}[{search}]"
+                lines.append(
+                    f"  {label:<22} "
+                    + " ".join("       -" if c is None else f"{c:8.2f}" for c in cells)
+                    + f"   ({per['frames']} frames)"
+                )
+        lines.append(f"  load average before/after each run: {row.get('loadavg')}")
     return "\n".join(lines)
 
 
