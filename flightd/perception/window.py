@@ -81,10 +81,10 @@ class WindowConfig:
         200.0, "px/s", 0.0, 100000.0, "half-side growth per second since the target's last hit"
     )
     max_hit_age_s: float = param(
-        0.35, "s", 0.0, 10.0, "no window when the followed target's last hit is older than this"
+        0.5, "s", 0.0, 10.0, "no window when the followed target's last hit is older than this"
     )
     max_estimate_age_s: float = param(
-        0.2, "s", 0.0, 10.0, "no window when the estimate and the frame are further apart in time"
+        0.5, "s", 0.0, 10.0, "no window when the estimate and the frame are further apart in time"
     )
     min_half_px: float = param(24.0, "px", 1.0, 5000.0, "smallest window half-side")
     max_area_fraction: float = param(

@@ -135,7 +135,7 @@ def test_full_frame_counts_as_the_periodic_search() -> None:
     sigma=st.floats(0.0, 0.2),
     speed=st.floats(0.0, 3.0),
     dt=st.floats(0.0, 0.2),
-    age=st.floats(0.0, 0.35),
+    age=st.floats(0.0, 0.5),
 )
 def test_window_grows_with_uncertainty_speed_and_age(
     z: float, sigma: float, speed: float, dt: float, age: float
