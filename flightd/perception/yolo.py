@@ -150,12 +150,12 @@ class YoloConfig:
         (), "", 0, 100000, "class ids that count as targets; empty = every class"
     )
     window_guard_px: int = param(
-        80,
+        64,
         "px",
         0,
         4096,
         "network-input pixels round a detection window that the network needs to score the window as "
-        "in the full frame (its receptive field; packaged model: outputs equal to 1e-5 from 72 px)",
+        "in the full frame (its receptive field; packaged model: hits equal to 1e-4 px from 64 px)",
     )
     warmup_runs: int = param(
         1,
