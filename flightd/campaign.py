@@ -174,15 +174,20 @@ class Progress:
 def run_local(jobs: Sequence[Job], workers: int, on_done: Callable[[dict[str, Any]], None]) -> None:
     """Fly the jobs in `workers` processes (spawned: no asyncio state crosses a fork)."""
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+    queue = list(jobs)
     try:
-        todo: set[Future[dict[str, Any]]] = {pool.submit(fly, j) for j in jobs}
-        while todo:
+        # One run per worker at a time: a pool hands a worker one call ahead, and on an interrupt
+        # that queued run would start anyway once the worker's current run ended.
+        todo: set[Future[dict[str, Any]]] = set()
+        while queue or todo:
+            while queue and len(todo) < workers:
+                todo.add(pool.submit(fly, queue.pop(0)))
             finished, todo = wait(todo, return_when=FIRST_COMPLETED)
             for f in finished:
                 on_done(f.result())
     except BaseException:
-        # interrupted: queued runs must not start (a worker would go on flying them); the running
-        # ones end with the interrupt their process group got, their children with them
+        # interrupted: nothing is queued behind the running runs, which end with the interrupt
+        # their process group got, their children with them
         pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown(wait=True)

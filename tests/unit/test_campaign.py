@@ -173,3 +173,39 @@ def test_a_run_that_could_not_start_is_tried_again_not_scored_as_a_mission_failu
     line = campaign.fly(job)
     assert not line["success"] and line["outcome"] == "did_not_start"
     assert line["start_retries"] == campaign.START_TRIES - 1
+
+
+def test_local_workers_never_hold_a_run_queued_behind_the_one_they_fly(monkeypatch: Any) -> None:
+    # A process pool hands each worker one call ahead; on an interrupt that queued run would still
+    # start once the worker's current run ends. So at most `workers` runs may be submitted at once.
+    from concurrent.futures import Future
+
+    outstanding: list[Future[dict[str, Any]]] = []
+    most = 0
+
+    class RecordingPool:
+        def __init__(self, max_workers: int, mp_context: Any) -> None:
+            self.max_workers = max_workers
+
+        def submit(self, fn: Any, job: Any) -> Future[dict[str, Any]]:
+            nonlocal most
+            f: Future[dict[str, Any]] = Future()
+            outstanding.append(f)
+            most = max(most, sum(not o.done() for o in outstanding))
+            return f
+
+        def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+            pass
+
+    def finishing_wait(todo: set[Future[dict[str, Any]]], return_when: Any) -> tuple[set, set]:
+        first = next(iter(todo))  # the pool finishes one run at a time
+        first.set_result({"seed": 0})
+        return {first}, todo - {first}
+
+    monkeypatch.setattr(campaign, "ProcessPoolExecutor", RecordingPool)
+    monkeypatch.setattr(campaign, "wait", finishing_wait)
+    done: list[dict[str, Any]] = []
+    jobs = [object() for _ in range(7)]
+    campaign.run_local(jobs, 2, done.append)  # type: ignore[arg-type]
+    assert len(done) == 7
+    assert most <= 2
