@@ -136,6 +136,7 @@ async def one_run(
     finally:
         for p in spinners:
             await p.stop(signal.SIGKILL)
+        ports.release()  # both children have stopped: nothing of this flight holds them
     result["load"] = load
     if load:
         result["load_avg_1m"] = round(os.getloadavg()[0], 2)

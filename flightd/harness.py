@@ -1,6 +1,6 @@
 """Start `flightd sim` and `flightd run` as separate processes on loopback, and watch them.
 
-Used by `flightd demo` and by the SITL integration tests: free ports, log capture (the daemon logs
+Used by `flightd demo` and by the SITL integration tests: free ports (reserved, see free_udp_port), log capture (the daemon logs
 JSON lines when not on a terminal), and a ground-station observer on the simulator's GCS port.
 
 Nothing outlives its parent, however the parent ends: each child asks the kernel for a signal when
@@ -15,11 +15,14 @@ import asyncio
 import contextlib
 import ctypes
 import ctypes.util
+import fcntl
 import json
 import os
+import random
 import signal
 import socket
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -67,10 +70,81 @@ def _die_with_parent(death_signal: int) -> Callable[[], None]:
     return setup
 
 
+# Loopback ports for flights side by side. A port found free by a port-0 bind is one the kernel may
+# hand to anyone else's port-0 bind before the flight binds it (a campaign worker beside this one:
+# LinkBindError). So a picked port lies below the kernel's ephemeral range, where no port-0 bind
+# lands, and is reserved by an advisory lock (flock) on a file named after it, which every flightd
+# picker respects: held until release_port() or this process's end (the kernel drops the lock).
+PORT_LOCK_DIR = Path(tempfile.gettempdir()) / "flightd-ports"
+PICK_PORT_MIN = 10000  # below: well-known services' habits
+PICK_TRIES = 500
+DEFAULT_EPHEMERAL = (32768, 60999)  # Linux's default ip_local_port_range
+_held_ports: dict[int, int] = {}  # port -> the lock file's descriptor
+
+
+def ephemeral_port_range() -> tuple[int, int]:
+    """The ports the kernel hands to port-0 binds (Linux's ip_local_port_range)."""
+    try:
+        lo, hi = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(lo), int(hi)
+    except (OSError, ValueError):
+        return DEFAULT_EPHEMERAL
+
+
+def _pick_range() -> tuple[int, int] | None:
+    """Where to pick: below the ephemeral range, else above it; None when neither leaves room."""
+    lo, hi = ephemeral_port_range()
+    if lo - PICK_PORT_MIN >= 1000:
+        return PICK_PORT_MIN, lo - 1
+    if 65535 - hi >= 1000:
+        return hi + 1, 65535
+    return None
+
+
+def _candidate_port(lo: int, hi: int) -> int:
+    return random.SystemRandom().randint(lo, hi)
+
+
+def _reserve(port: int) -> bool:
+    """Lock `port` for this process if no other picker holds it and nothing is bound to it."""
+    if port in _held_ports:
+        return False
+    PORT_LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    fd = os.open(PORT_LOCK_DIR / f"udp-{port}.lock", os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return False
+    try:  # held by something that is not a flightd picker (a ground station on its own)?
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind((LOOPBACK, port))
+    except OSError:
+        os.close(fd)
+        return False
+    _held_ports[port] = fd
+    return True
+
+
 def free_udp_port() -> int:
+    """A loopback UDP port nothing holds, reserved for this process until `release_port`."""
+    span = _pick_range()
+    if span is not None:
+        for _ in range(PICK_TRIES):
+            port = _candidate_port(*span)
+            if _reserve(port):
+                return port
+    # no room outside the ephemeral range (or all taken): a port-0 pick, racy but working
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind((LOOPBACK, 0))
         return int(s.getsockname()[1])
+
+
+def release_port(port: int) -> None:
+    """Give a picked port back to the other pickers (a no-op for one this process does not hold)."""
+    fd = _held_ports.pop(port, None)
+    if fd is not None:
+        os.close(fd)  # closing the descriptor drops its flock
 
 
 @dataclass
@@ -201,6 +275,11 @@ class SitlPorts:
     @staticmethod
     def pick() -> SitlPorts:
         return SitlPorts(free_udp_port(), free_udp_port(), free_udp_port())
+
+    def release(self) -> None:
+        """Give the ports back once the flight that used them has stopped."""
+        for p in (self.offboard, self.gcs, self.operator):
+            release_port(p)
 
 
 async def start_sim(
