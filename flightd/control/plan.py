@@ -4,7 +4,8 @@ The reference travels toward each step's goal on a trapezoidal speed profile: it
 slows down at `accel_mps2` and cruises at the step's speed, v = min(v + a dt, v_max, ~sqrt(2 a s))
 with s the distance left. Position, velocity and acceleration of the reference are all returned,
 so the controller gets feed-forward and a 1 m move arrives without overshoot. A step is done when
-the reference has arrived and the vehicle is within the step's tolerance (hold: when its time is up).
+the reference has arrived and the vehicle is within the step's tolerance (a takeoff: its altitude
+within tolerance, horizontally within TAKEOFF_HORIZONTAL_TOLERANCE_M; hold: when its time is up).
 """
 
 from __future__ import annotations
@@ -13,6 +14,12 @@ import math
 from dataclasses import dataclass
 
 from flightd.msgs import ZERO3, Vec3
+
+# A takeoff is a climb: it is reached at its altitude (within the step's tolerance) while the vehicle
+# is within this of the point above its start. Wind blows a hovering vehicle a few tens of
+# centimetres aside, more than a move's 3D tolerance; the steps after it hold the position
+# themselves. Farther off than this, something else is wrong and the step times out.
+TAKEOFF_HORIZONTAL_TOLERANCE_M = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,7 +123,7 @@ class PlanRunner:
                 return Reference(self.ref_p, ZERO3, self.index, step.name)
             assert self._goal is not None
             v, a = self._advance(self._goal, step.speed_mps, dt_s)
-            arrived = self.ref_p == self._goal and math.dist(p_ned_m, self._goal) <= step.tolerance_m
+            arrived = self.ref_p == self._goal and _within(step, p_ned_m, self._goal)
             if arrived:
                 self._next()
                 continue
@@ -166,6 +173,17 @@ class PlanRunner:
         self.index += 1
         self._step_t0 = None
         self._goal = None
+
+
+def _within(step: PlanStep, p_ned_m: Vec3, goal_ned_m: Vec3) -> bool:
+    """The vehicle is where the step wanted it: a takeoff at its altitude and roughly above its
+    start (TAKEOFF_HORIZONTAL_TOLERANCE_M), a move within its tolerance in 3D."""
+    if step.action == "takeoff":
+        horizontal_m = math.hypot(p_ned_m[0] - goal_ned_m[0], p_ned_m[1] - goal_ned_m[1])
+        return abs(p_ned_m[2] - goal_ned_m[2]) <= step.tolerance_m and horizontal_m <= max(
+            step.tolerance_m, TAKEOFF_HORIZONTAL_TOLERANCE_M
+        )
+    return math.dist(p_ned_m, goal_ned_m) <= step.tolerance_m
 
 
 def _add(a: Vec3, b: Vec3) -> Vec3:

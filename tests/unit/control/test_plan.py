@@ -5,7 +5,9 @@ from __future__ import annotations
 import itertools
 import math
 
-from flightd.control.plan import PlanRunner, PlanStep
+from flightd.control.plan import TAKEOFF_HORIZONTAL_TOLERANCE_M, PlanRunner, PlanStep
+
+ZERO = (0.0, 0.0, 0.0)
 
 
 def run_until(runner: PlanRunner, t_end: float, dt: float = 0.005, follow: bool = True):
@@ -69,3 +71,38 @@ def test_reference_respects_speed_and_acceleration_and_arrives_at_rest():
     assert max(speeds) <= 0.7 + 1e-9
     assert all(abs(b - a) <= 0.5 * 0.01 + 1e-9 for a, b in itertools.pairwise(speeds))
     assert refs[-1][1].finished and speeds[-2] < 0.05  # braked before the goal
+
+
+def _hover_at(runner: PlanRunner, p_ned_m: tuple[float, float, float], t_end_s: float) -> list:
+    """The plan's references while the vehicle hovers at p (it does not follow the reference)."""
+    refs, t = [], 0.0
+    while t < t_end_s:
+        ref = runner.update(t, p_ned_m, 0.02)
+        refs.append(ref)
+        if ref.step_index > 0 or ref.failed:
+            break
+        t += 0.02
+    return refs
+
+
+def test_a_takeoff_in_wind_is_reached_at_its_altitude_though_blown_aside():
+    # Given a takeoff to 1.5 m (tolerance 0.1 m) whose vehicle the wind holds 0.3 m off its goal
+    runner = PlanRunner([PlanStep("takeoff", altitude_m=1.5, tolerance_m=0.1), PlanStep("hold", 5.0)], ZERO)
+    # When it hovers at the step's altitude (within tolerance) but not over its start point
+    refs = _hover_at(runner, (0.25, -0.17, -1.46), 70.0)
+    # Then the takeoff is reached (the mission's position holding takes the residual), not failed
+    assert not refs[-1].failed
+    assert refs[-1].step_index == 1
+
+
+def test_a_takeoff_is_not_reached_short_of_its_altitude_or_far_off_to_the_side():
+    for p in ((0.0, 0.0, -1.3), (TAKEOFF_HORIZONTAL_TOLERANCE_M + 0.2, 0.0, -1.5)):
+        runner = PlanRunner([PlanStep("takeoff", altitude_m=1.5, tolerance_m=0.1, timeout_s=20.0)], ZERO)
+        refs = _hover_at(runner, p, 30.0)
+        assert refs[-1].failed, p
+
+
+def test_a_move_still_needs_the_vehicle_within_its_tolerance_in_3d():
+    runner = PlanRunner([PlanStep("move", offset_ned_m=(1.0, 0.0, 0.0), timeout_s=20.0)], ZERO)
+    refs = _hover_at(runner, (1.0, 0.25, 0.0), 30.0)
+    assert refs[-1].failed
