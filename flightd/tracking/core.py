@@ -74,7 +74,9 @@ The timeouts are checked on every call, in O(1) unless one is due; the field of 
 track on every prediction, of the others with every camera frame (with or without detections).
 
 Selection. Tracks carry stable ids (1, 2, ...). The followed target is the operator's choice
-(`select(track_id)`) while that track lives, else the first confirmed live track (or, with
+(`select(track_id)`) while that track lives; once it is dropped, the confirmed track nearest where it
+was (within reacquire_radius_m; none: nothing), decided again as tracks are confirmed, so a look-alike
+beside the spot that comes back first does not keep it, until the next select(); else the first confirmed live track (or, with
 `nearest_aim`, the one nearest the aim; with `identity`, the one whose detections carry the most
 evidence of the target's block round the hole, flightd.tracking.identity, averaged over its hits,
 above `identity_min_evidence` after `identity_min_hits`: what it is, not where the camera points).
@@ -140,6 +142,9 @@ ROTATION_TOL = 1e-3
 # beyond them are garbage (and would overflow the squared distances of the KDE).
 MAX_POINT_RANGE_M = 100.0
 MAX_ODOMETRY_ABS = 1e6
+# Re-acquiring a dropped chosen track: another track must be this much nearer the remembered spot to
+# take over from the one followed (the estimates of two tracks on one spot jitter by millimetres).
+LOCK_HYSTERESIS_M = 0.005
 
 
 # --- configuration ----------------------------------------------------------------------------------
@@ -795,6 +800,7 @@ class TargetTracker:
         self._next_expiry_t_s = math.inf  # earliest confirm timeout among the tracks
         self._operator_id: int | None = None
         self._lock_p_world: Vec3 | None = None  # where a dropped chosen track was (re-acquire)
+        self._lock_id: int | None = None  # the track that re-acquire follows now
         self._auto_id: int | None = None  # nearest_aim's and identity's sticky choice
         self._chosen_by = ""
         self._sel: _Track | None = None  # the followed track, decided when tracks or choices change
@@ -972,12 +978,13 @@ class TargetTracker:
         until then nothing else is followed (the mission's target-lost timeout decides)."""
         if track_id is None:
             self._operator_id = None
-            self._lock_p_world = None
+            self._lock_p_world, self._lock_id = None, None
             self._reselect()
             return True
         if track_id not in self._tracks:
             return False
-        self._operator_id = track_id
+        # An explicit choice (the mission's lock at ALIGN, the operator) replaces the spot waited for.
+        self._operator_id, self._lock_p_world, self._lock_id = track_id, None, None
         self._reselect()
         return True
 
@@ -1307,7 +1314,7 @@ class TargetTracker:
         self._next_expiry_t_s = math.inf
         # Everything is forgotten (operator reset, or the odometry's world frame went unusable):
         # a remembered spot to re-acquire means nothing any more.
-        self._lock_p_world = None
+        self._lock_p_world, self._lock_id = None, None
         self._reselect()
 
     def _reselect(self) -> None:
@@ -1327,18 +1334,7 @@ class TargetTracker:
             self._chosen_by = "lock" if self._chosen_by == "lock" else "selected"
             return self._tracks[self._operator_id]
         if self._lock_p_world is not None:
-            lock = self._lock_p_world
-            near = [
-                tr
-                for tr in self._tracks.values()
-                if tr.confirmed_t_s is not None and math.dist(tr.p, lock) <= self.cfg.reacquire_radius_m
-            ]
-            if near:
-                tr = min(near, key=lambda t: math.dist(t.p, lock))
-                self._operator_id, self._lock_p_world = tr.track_id, None
-                self._chosen_by = "lock"
-                return tr
-            return None  # keep waiting for the chosen target rather than take another
+            return self._choose_lock(self._lock_p_world)
         confirmed = [tr for tr in self._tracks.values() if tr.confirmed_t_s is not None]
         if not confirmed:
             return None
@@ -1381,6 +1377,27 @@ class TargetTracker:
                 return auto
         self._chosen_by = "first"
         return min(confirmed, key=lambda tr: (tr.confirmed_t_s, tr.track_id))
+
+    def _choose_lock(self, lock: Vec3) -> _Track | None:
+        """The confirmed track nearest where the chosen target was, within reacquire_radius_m; none
+        there: wait for it rather than take another. Not latched: a look-alike beside the spot may
+        be confirmed before the target's own track is, which then takes over (nearer by more than
+        LOCK_HYSTERESIS_M) until a select() (the mission's lock at ALIGN, the operator) decides."""
+        near = {
+            tr.track_id: math.dist(tr.p, lock)
+            for tr in self._tracks.values()
+            if tr.confirmed_t_s is not None and math.dist(tr.p, lock) <= self.cfg.reacquire_radius_m
+        }
+        if not near:
+            self._lock_id = None
+            return None
+        best = min(near, key=lambda tid: (near[tid], tid))
+        cur = self._lock_id
+        if cur in near and near[cur] <= near[best] + LOCK_HYSTERESIS_M:
+            best = cur
+        self._lock_id = best
+        self._chosen_by = "lock"
+        return self._tracks[best]
 
     def _choose_identity(self, confirmed: list[_Track]) -> _Track | None:
         """The confirmed track with the most evidence of being the target, if it has enough; the

@@ -609,3 +609,38 @@ def test_an_operator_reset_forgets_the_chosen_spot_too():
     run(tr, HOVER, 2.0, lambda t, i: det.frame(t, i, HOVER, [aside]), t0_s=2.005)
     est = tr.predict(4.0)
     assert est.valid and err_m(est.p_world_ned_m, aside) < 0.03  # not waiting for the old spot
+
+
+def test_a_retry_takes_up_the_track_nearest_the_engaged_target_not_the_first_one_near_it():
+    """The engaged target's track drops out (a camera blackout); when the view returns, a look-alike
+    close beside it is confirmed first. The lock follows the track most consistent with where the
+    engaged target was, so once the target's own track is confirmed it is the one followed."""
+    cfg = TrackerConfig(
+        init_window_s=0.5,
+        confirm_timeout_s=0.5,
+        gate="fixed",
+        gate_radius_m=0.015,
+        kde_bandwidth_m=0.01,
+        reacquire_radius_m=0.05,
+    )
+    hole = target_ahead(1.0, HOVER)
+    look_alike = target_ahead(1.0, HOVER, offset_ey_m=0.04)  # within the re-acquire radius
+    tr = initialised(cfg, HOVER, [hole, look_alike])
+    engaged = next(e for e in tr.tracks() if err_m(e.p_world_ned_m, hole) < 0.005)
+    assert tr.select(engaged.track_id)
+    # blackout: every track is dropped, the engaged spot is remembered
+    run(tr, HOVER, 1.0, lambda t, i: None, t0_s=2.005)
+    assert tr.status().tracks == 0 and not tr.predict(3.0).valid
+    # the look-alike comes back first, then the hole too
+    run(tr, HOVER, 1.0, lambda t, i: frame_of(t, HOVER, [look_alike], i), t0_s=3.005)
+    run(tr, HOVER, 2.0, lambda t, i: frame_of(t, HOVER, [hole, look_alike], i), t0_s=4.005)
+    assert tr.status().confirmed_tracks == 2
+    est = tr.predict(6.0)
+    assert est.valid and est.chosen_by == "lock"
+    assert err_m(est.p_world_ned_m, hole) < 0.005, "followed the look-alike beside the engaged target"
+    assert est.track_id != engaged.track_id
+    # the mission's lock at ALIGN then holds it; an operator's choice overrides the engaged spot
+    assert tr.select(est.track_id) and err_m(tr.predict(6.0).p_world_ned_m, hole) < 0.005
+    other = next(e for e in tr.tracks() if err_m(e.p_world_ned_m, look_alike) < 0.005)
+    assert tr.select(other.track_id)
+    assert err_m(tr.predict(6.0).p_world_ned_m, look_alike) < 0.005
