@@ -4,7 +4,9 @@ The target is an 8 mm hole in a light 3 x 3 cm block standing 1 cm proud of the 
 look-alikes (ink dots, plug remnants, screw holes, markers) are flat marks on the board. What the
 block adds to the image is its outline: the side faces and the hard shadow make a square of strong
 brightness gradient round the hole, at a distance from it that only depends on the block's size in
-pixels. Nothing flat on the board has that square. `block_evidence` measures it: the mean gradient
+pixels. Nothing flat on the board has that square; a straight edge through a spot (the board's
+border beside a look-alike) lights its sides too, but carries on past its corners, which a block's
+outline does not. `block_evidence` measures it: the mean gradient
 on a square outline centred on the detection, over the mean gradient inside and outside it, at
 the best of a range of sizes (the distance, hence the block's size in pixels, is not known yet
 when an image is searched; perspective on a wall at an angle narrows the square, so narrower
@@ -25,6 +27,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from flightd.schema import param
+
+# A side's line is looked at past the outline's corners from here (in block sides from the centre;
+# the corner is at 0.5, the block's hard shadow may carry a side's line a little past it).
+EDGE_FROM_SIDES = 0.65
 
 
 @dataclass(frozen=True)
@@ -97,8 +103,18 @@ def block_ratio(
             c_on, m_on = mag[corner], mag[on & ~corner]
             if c_on.size < 4 or m_on.size < 4 or off.size < 8:
                 continue
+            # a square, not a straight edge through the spot (a board's border beside a look-alike,
+            # with the spot's own rim in the band): a side's line carries on past the outline's
+            # corners only for an edge, so the strongest such extension counts as surroundings
+            ext = 0.0
+            for along, across in ((dx, yy - v_px), (dx, v_px - yy), (dy, xx - u_px), (dy, u_px - xx)):
+                line = (
+                    (np.abs(across - half) <= cfg.band_px) & (along >= EDGE_FROM_SIDES * s) & (along <= reach)
+                )
+                if np.count_nonzero(line) >= 4:
+                    ext = max(ext, _median(mag[line]))
             # medians: a neighbouring spot covers a few band pixels, an outline most of them
-            r = min(_median(c_on), _median(m_on)) / (_median(off) + 1.0)
+            r = min(_median(c_on), _median(m_on)) / (max(_median(off), ext) + 1.0)
             if not r <= best:  # NaN-safe max
                 best = r
     return best

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -97,3 +98,41 @@ def test_identity_follows_nothing_without_evidence_and_the_operator_still_choose
     assert tr.select(other.track_id)
     est = tr.predict(3.0)
     assert est.valid and est.track_id == other.track_id and est.chosen_by == "selected"
+
+
+def _wall(level: float, seed: int = 3) -> np.ndarray:
+    return np.clip(level + np.random.default_rng(seed).normal(0.0, 1.5, (200, 200)), 0.0, 255.0)
+
+
+def _spot(img: np.ndarray, u: float, v: float, d_px: float, level: float) -> None:
+    yy, xx = np.mgrid[: img.shape[0], : img.shape[1]]
+    img[np.hypot(xx - u, yy - v) <= d_px / 2] = level
+
+
+def _camera(img: np.ndarray) -> np.ndarray:
+    """The renderer's optics: blur, then sensor noise."""
+    img = cv2.GaussianBlur(img, (0, 0), 1.0) + np.random.default_rng(4).normal(0.0, 1.0, img.shape)
+    return np.clip(img, 0.0, 255.0).astype(np.uint8)
+
+
+@pytest.mark.parametrize("edge_below_px", [4, 5, 6])
+def test_a_dark_spot_beside_a_boards_border_is_no_block(edge_below_px: int) -> None:
+    """A straight brightness edge just below a spot (a lit whiteboard's border against the wall)
+    lights the outline's sides and corners with the spot's own rim: it scored as a clear block, and
+    a plug remnant on the border of a glare-lit board was followed as the target (drawn scene of
+    seed 9112). The edge carries on past the outline's corners; a block's outline does not."""
+    img = _wall(200.0)
+    img[: 100 + edge_below_px, :] += 37.0
+    _spot(img, 100.0, 100.0, 4.0, 140.0)
+    cfg = BlockEvidenceConfig(enabled=True)
+    assert block_evidence(_camera(img), 100.0, 100.0, 4.6, cfg) < 0.1
+
+
+def test_a_block_round_a_hole_lit_from_one_side_is_still_one() -> None:
+    img = _wall(150.0)
+    img[108:114, 88:114] = 90.0  # the block's hard shadow, below and to the right
+    img[88:114, 108:114] = 90.0
+    img[86:108, 86:108] = 225.0  # its light face, 22 px
+    _spot(img, 97.0, 97.0, 6.0, 30.0)  # the hole
+    cfg = BlockEvidenceConfig(enabled=True)
+    assert block_evidence(_camera(img), 97.0, 97.0, 6.0, cfg) > 0.9
