@@ -112,6 +112,7 @@ def fly(job: Job) -> dict[str, Any]:
     line.setdefault("wall_s", round(time.monotonic() - t0, 1))
     line["start_retries"] = retries
     line["lockstep"] = job.lockstep
+    line["profile"], line["speed"] = job.profile, job.speed  # what its replay must fly
     return line
 
 
@@ -292,6 +293,11 @@ def failures_text(results: Sequence[dict[str, Any]], lockstep: bool) -> str:
     lines = [f"{len(bad)} failure(s):"]
     for r in bad:
         ls = " --lockstep" if r.get("lockstep", lockstep) else ""
+        speed = r.get("speed", 1.0)
+        if speed != 1.0:
+            ls += f" --speed {speed:g}"
+        if r.get("profile", DEFAULT_PROFILE) != DEFAULT_PROFILE:
+            ls += f" --profile {r['profile']}"
         lines.append(f"  seed {r['seed']}: {r.get('reason', r.get('outcome', ''))}")
         lines.append(f"    replay: flightd demo --scenario {r['scenario']} --seed {r['seed']}{ls}")
     return "\n".join(lines)

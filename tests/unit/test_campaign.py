@@ -173,3 +173,35 @@ def test_a_run_that_could_not_start_is_tried_again_not_scored_as_a_mission_failu
     line = campaign.fly(job)
     assert not line["success"] and line["outcome"] == "did_not_start"
     assert line["start_retries"] == campaign.START_TRIES - 1
+
+
+def test_the_replay_command_flies_the_profile_and_speed_the_campaign_flew() -> None:
+    """A campaign on another profile (the identity one) replayed on the demo's default profile
+    flies a different mission: the replay line names the run's profile and speed."""
+    rec = {
+        "seed": 9112,
+        "scenario": "s/scenario_9112.yaml",
+        "success": False,
+        "reason": "touched, but the tip never sat in the hole",
+        "lockstep": True,
+        "profile": "profiles/sitl_mission_identity.yaml",
+        "speed": 0.0,
+    }
+    text = campaign.failures_text([rec], lockstep=True)
+    assert (
+        "flightd demo --scenario s/scenario_9112.yaml --seed 9112 --lockstep --speed 0 "
+        "--profile profiles/sitl_mission_identity.yaml" in text
+    )
+    # the default profile at speed 1 needs neither
+    rec.update(profile=campaign.DEFAULT_PROFILE, speed=1.0, lockstep=False)
+    assert campaign.failures_text([rec], lockstep=False).endswith("--seed 9112")
+
+
+def test_a_flown_line_says_its_profile_and_speed(monkeypatch: pytest.MonkeyPatch) -> None:
+    async def one_run(*a: Any, **k: Any) -> dict[str, Any]:
+        return {"success": True, "ee_error_mm": 1.0}
+
+    monkeypatch.setattr("flightd.demo.one_run", one_run)
+    job = Job(9300, __file__, "", {}, "profiles/sitl_mission_identity.yaml", 0.0, True)
+    line = campaign.fly(job)
+    assert line["profile"] == "profiles/sitl_mission_identity.yaml" and line["speed"] == 0.0
