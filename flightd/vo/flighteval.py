@@ -105,6 +105,11 @@ class FlightEvalConfig:
     imu_noise: ImuNoise = field(default_factory=ImuNoise)
     gyro_bias_sigma_radps: float = 0.002
     accel_bias_sigma_mps2: float = 0.03
+    # Every row starts at the true initial pose, so the filter is told its attitude is known (to a
+    # numerical floor). Global yaw is unobservable from relative poses and an IMU: a wider prior
+    # never shrinks, and the filter keeps trading velocity noise into a yaw it believes uncertain
+    # (with perfect relative poses and a 1 deg prior, yaw wandered by up to 1.8 deg in 3 minutes).
+    init_sigma_att_rad: float = 1e-4
 
     def room_seed(self, i: int) -> int:
         return FLIGHT_ROOM_SEED0 + i
@@ -183,7 +188,7 @@ def run_flight(
     kf_fusion: dict[str, KeyframeFusion] = {}
     for name in [*(f"ukf_{e}" for e in fused), *(["imu_only"] if cfg.imu_only else [])]:
         u = VisualInertialUkf(_T_BC, cfg.imu_noise)
-        u.initialize(T_true[0], flight.v_world_mps[0])
+        u.initialize(T_true[0], flight.v_world_mps[0], sigma_att_rad=cfg.init_sigma_att_rad)
         ukfs[name] = u
         if name.startswith("ukf_") and getattr(estimators[name[4:]], "keyframes", False):
             kf_fusion[name] = KeyframeFusion(u)  # clone held at the keyframe
