@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ from flightd.vo.flighteval import (
     evaluate_flights,
     evo_metrics,
     paper_comparison,
+    run_flight,
 )
 from flightd.vo.longflight import LongFlightConfig, euler_to_matrix_batch, imu_for_flight, long_flight
 from flightd.vo.synth import RoomScene
@@ -195,3 +197,46 @@ def test_estimator_groups_flown_apart_are_merged(tmp_path: Path) -> None:
     res = evaluate_flights(cfg, {"classical": _MustNotRun(), "other": other}, tmp_path)  # type: ignore[dict-item]
     assert set(res["rows"]) == {"classical", "ukf_classical", "imu_only", "other"}
     assert res["rows"]["other"]["roll_deg"] == pytest.approx(res["rows"]["classical"]["roll_deg"])
+
+
+class _TruthOdometry:
+    """Perfect relative poses with a realistic frame-pair covariance (classical odometry's size)."""
+
+    name = "truth"
+
+    def reset(self) -> None:
+        pass
+
+    def estimate(self, prev, curr, intrinsics):  # type: ignore[no-untyped-def]
+        from flightd.vo.estimator import RelativePose
+
+        T = np.linalg.inv(prev.T_world_cam) @ curr.T_world_cam
+        cov = np.diag([7e-4**2] * 3 + [math.radians(0.012) ** 2] * 3)
+        return RelativePose(T, cov, 100, True)
+
+
+@dataclass(frozen=True)
+class _DiagnosticRooms(FlightEvalConfig):
+    """Rooms away from the held-out evaluation flights."""
+
+    def room_seed(self, i: int) -> int:
+        return 31_000 + i
+
+
+def test_perfect_relative_poses_do_not_rotate_the_fused_yaw() -> None:
+    # Global yaw is unobservable from relative poses and an IMU, so the filter must not move it
+    # away from the true start it is given: with a 1 deg attitude prior that never shrank, IMU
+    # noise was traded into yaw through the translation updates (max 0.19 and 0.31 deg here).
+    cfg = _DiagnosticRooms(
+        n_flights=1,
+        flight=LongFlightConfig(duration_s=40.0),
+        intrinsics=SEVEN_SCENES.scaled(0.125),  # 80x60: only the poses matter here
+        fuse=("truth",),
+        imu_only=False,
+    )
+    worst = []
+    for i in range(2):
+        run = run_flight(cfg, i, {"truth": _TruthOdometry()})  # type: ignore[dict-item]
+        e = attitude_errors_deg(run.T_est["ukf_truth"], run.T_true)
+        worst.append(float(e[:, 2].max()))
+    assert max(worst) < 0.1, worst
