@@ -1,6 +1,6 @@
 # The peg-insertion mission for scenes it was not tuned on (`flightd campaign --profile`): the
 # target chosen by the block round the hole (tracking.selection: identity), ACQUIRE searching the
-# heading +-35 deg. Not yet the main job's default: a 6-run fresh campaign succeeded in 0 of 6.
+# heading +-35 deg. Not yet the main job's default: fresh campaigns 0/6 (seeds 9100-9113), 1/3 (9300-9302).
 # The rest as profiles/sitl_mission.yaml:
 # `flightd sim` renders RGB + ToF from the true pose and simulates the tip touching the wall; the
 # daemon detects the 8 mm hole (blob detector), fuses ToF depth, tracks it at the odometry rate and
